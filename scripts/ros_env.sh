@@ -1,0 +1,13 @@
+# Source me: the environment every script, test and CI run uses to reach ROS 2 from the venv.
+# DDS discovery stays on loopback, and each run gets its own domain id unless one is given.
+_wc_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export WORLDCLONER_ROOT="$_wc_root"
+export VIRTUAL_ENV="$_wc_root/.venv"
+export PATH="$VIRTUAL_ENV/bin:$PATH"
+export AMENT_PREFIX_PATH="$_wc_root/install/worldcloner_ros:$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+# 1..100: a private domain per run (pid-derived) unless the caller pinned one.
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ($$ % 100) + 1 ))}"
+export PYTHONPATH="$_wc_root${PYTHONPATH:+:$PYTHONPATH}"
+unset _wc_root

@@ -1,0 +1,305 @@
+"""The typed symbolic state: feature schemas, object slots, episode layout, outcomes.
+
+A symbolic state is a fixed-length ``np.ndarray`` of ``STATE_DTYPE`` whose meaning is given by
+a :class:`FeatureSchema`. Every feature is an integer code:
+
+* ``ordinal`` features (positions) take integer values in ``[low, high]``; a rule's interval
+  over them is ``[min, max]``;
+* ``categorical`` features take a code ``0..len(values)-1`` naming one of ``values``; a rule's
+  interval over them is a set of codes.
+
+*Base* features are what effects change (agent pose, inventory, object positions, door state).
+*Derived* features (the cell in front of the agent) are a function of the base features and the
+episode's :class:`Layout`; they are recomputed after an effect is applied, never predicted.
+
+Conventions (documented in docs/symbolic_state.md):
+
+* a carried object's position features equal the agent's position, so picking up, carrying and
+  dropping are all constant deltas given the agent's direction;
+* ``front_color`` / ``front_state`` are ``"none"`` where MiniGrid's encoding has no colour or
+  state (empty cells, walls' state, ...), so a printed rule never says "red empty cell".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
+
+STATE_DTYPE = np.int32
+
+#: MiniGrid direction codes 0..3 as names (0 = facing +x).
+DIRECTIONS: tuple[str, ...] = ("right", "down", "left", "up")
+#: Object type names in MiniGrid index order (code == ``OBJECT_TO_IDX[name]``).
+OBJECT_TYPES: tuple[str, ...] = tuple(sorted(OBJECT_TO_IDX, key=OBJECT_TO_IDX.get))
+#: ``"none"`` then MiniGrid colours in index order (code == ``COLOR_TO_IDX[name] + 1``).
+FRONT_COLORS: tuple[str, ...] = ("none",) + tuple(sorted(COLOR_TO_IDX, key=COLOR_TO_IDX.get))
+#: ``"none"`` then MiniGrid door states in index order (code == ``STATE_TO_IDX[name] + 1``).
+FRONT_STATES: tuple[str, ...] = ("none",) + tuple(sorted(STATE_TO_IDX, key=STATE_TO_IDX.get))
+#: Door states in MiniGrid index order (code == ``STATE_TO_IDX[name]``).
+DOOR_STATES: tuple[str, ...] = tuple(sorted(STATE_TO_IDX, key=STATE_TO_IDX.get))
+
+
+class FeatureKind(str, Enum):
+    ORDINAL = "ordinal"
+    CATEGORICAL = "categorical"
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One state feature: its name, kind, domain and whether effects change it."""
+
+    name: str
+    kind: FeatureKind
+    low: int = 0
+    high: int = 0
+    values: tuple[str, ...] = ()
+    base: bool = True
+
+    def __post_init__(self) -> None:
+        if self.kind is FeatureKind.CATEGORICAL:
+            if not self.values:
+                raise ValueError(f"categorical feature {self.name!r} needs values")
+            object.__setattr__(self, "low", 0)
+            object.__setattr__(self, "high", len(self.values) - 1)
+        elif self.low > self.high:
+            raise ValueError(f"ordinal feature {self.name!r}: low {self.low} > high {self.high}")
+
+    def code(self, value: int | str) -> int:
+        """The integer code of ``value`` (a value name for categorical features)."""
+        if isinstance(value, str):
+            if self.kind is not FeatureKind.CATEGORICAL or value not in self.values:
+                raise ValueError(f"feature {self.name!r}: unknown value {value!r}; expected one of {self.values or (self.low, self.high)}")
+            return self.values.index(value)
+        value = int(value)
+        if not self.low <= value <= self.high:
+            raise ValueError(f"feature {self.name!r}: value {value} outside {self.low}..{self.high}")
+        return value
+
+    def readable(self, code: int) -> int | str:
+        """The human form of a code: a value name for categorical, the integer otherwise."""
+        return self.values[int(code)] if self.kind is FeatureKind.CATEGORICAL else int(code)
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"name": self.name, "kind": self.kind.value, "base": self.base}
+        if self.kind is FeatureKind.CATEGORICAL:
+            out["values"] = list(self.values)
+        else:
+            out["low"], out["high"] = self.low, self.high
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "Feature":
+        kind = FeatureKind(data["kind"])
+        if kind is FeatureKind.CATEGORICAL:
+            return cls(data["name"], kind, values=tuple(data["values"]), base=bool(data["base"]))
+        return cls(data["name"], kind, int(data["low"]), int(data["high"]), base=bool(data["base"]))
+
+
+@dataclass(frozen=True)
+class ObjectSlot:
+    """A movable or stateful world object whose position (and state) are base features.
+
+    ``state_feature`` is set for doors. A key slot is carried when the ``carrying`` feature
+    names it (``"<color> <type>"``).
+    """
+
+    name: str
+    type: str
+    color: str
+    x_feature: str
+    y_feature: str
+    state_feature: str | None = None
+
+    @property
+    def label(self) -> str:
+        return f"{self.color} {self.type}"
+
+
+@dataclass(frozen=True)
+class FeatureSchema:
+    """An ordered, typed feature vector layout shared by envs, rule model, wire and renderer."""
+
+    name: str
+    features: tuple[Feature, ...]
+    slots: tuple[ObjectSlot, ...] = ()
+    _index: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        names = [f.name for f in self.features]
+        if len(set(names)) != len(names):
+            raise ValueError(f"schema {self.name!r}: duplicate feature names")
+        self._index.update({n: i for i, n in enumerate(names)})
+
+    def __len__(self) -> int:
+        return len(self.features)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.features)
+
+    def index(self, name: str) -> int:
+        try:
+            return self._index[name]
+        except KeyError:
+            raise KeyError(f"schema {self.name!r} has no feature {name!r}; features: {self.names}") from None
+
+    def feature(self, name: str) -> Feature:
+        return self.features[self.index(name)]
+
+    @property
+    def base_mask(self) -> np.ndarray:
+        """Boolean mask of base features (those effects change)."""
+        return np.array([f.base for f in self.features], dtype=bool)
+
+    @property
+    def lows(self) -> np.ndarray:
+        return np.array([f.low for f in self.features], dtype=STATE_DTYPE)
+
+    @property
+    def highs(self) -> np.ndarray:
+        return np.array([f.high for f in self.features], dtype=STATE_DTYPE)
+
+    def is_valid(self, state: np.ndarray) -> bool:
+        state = np.asarray(state)
+        return state.shape == (len(self),) and bool(np.all((state >= self.lows) & (state <= self.highs)))
+
+    def make_state(self, values: Mapping[str, int | str]) -> np.ndarray:
+        """Build a state from ``{feature name: value}`` (value names allowed); all features needed."""
+        missing = set(self.names) - set(values)
+        extra = set(values) - set(self.names)
+        if missing or extra:
+            raise ValueError(f"schema {self.name!r}: missing features {sorted(missing)}, unknown {sorted(extra)}")
+        return np.array([f.code(values[f.name]) for f in self.features], dtype=STATE_DTYPE)
+
+    def state_to_json(self, state: np.ndarray) -> dict[str, int | str]:
+        """Readable JSON form: ``{"agent_x": 3, "carrying": "yellow key", ...}``."""
+        return {f.name: f.readable(v) for f, v in zip(self.features, np.asarray(state))}
+
+    def state_from_json(self, data: Mapping[str, int | str]) -> np.ndarray:
+        return self.make_state(data)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "features": [f.to_json() for f in self.features],
+            "slots": [vars(s) for s in self.slots],
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "FeatureSchema":
+        return cls(
+            data["name"],
+            tuple(Feature.from_json(f) for f in data["features"]),
+            tuple(ObjectSlot(**s) for s in data.get("slots", ())),
+        )
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """The non-state part of a transition's effect: did the episode end, and at the goal?
+
+    Reward is not learned: it follows from MiniGrid's formula given ``goal_reached`` and the
+    step counter (``1 - 0.9 * step_count / max_steps``).
+    """
+
+    terminated: bool = False
+    goal_reached: bool = False
+
+    def to_json(self) -> dict[str, bool]:
+        return {"terminated": self.terminated, "goal_reached": self.goal_reached}
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Episode context: the schema, the static cells and limits, everything not a feature.
+
+    ``static`` is a (width, height, 3) uint8 MiniGrid encoding of the cells that never change
+    within an episode (walls, lava, goal, empty floor as (1, 0, 0)); slot objects (keys, doors)
+    are not in it: they are placed from the state's features.
+    """
+
+    schema: FeatureSchema
+    static: np.ndarray
+    max_steps: int
+    agent_view_size: int = 7
+    see_through_walls: bool = False
+
+    @property
+    def width(self) -> int:
+        return int(self.static.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.static.shape[1])
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "schema": self.schema.to_json(),
+            "width": self.width,
+            "height": self.height,
+            "static": self.static.astype(int).tolist(),
+            "max_steps": self.max_steps,
+            "agent_view_size": self.agent_view_size,
+            "see_through_walls": self.see_through_walls,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "Layout":
+        static = np.asarray(data["static"], dtype=np.uint8)
+        if static.shape != (data["width"], data["height"], 3):
+            raise ValueError(f"layout static grid has shape {static.shape}, expected ({data['width']}, {data['height']}, 3)")
+        return cls(FeatureSchema.from_json(data["schema"]), static, int(data["max_steps"]), int(data["agent_view_size"]), bool(data["see_through_walls"]))
+
+
+def _agent_features(size: int) -> list[Feature]:
+    return [
+        Feature("agent_x", FeatureKind.ORDINAL, 0, size - 1),
+        Feature("agent_y", FeatureKind.ORDINAL, 0, size - 1),
+        Feature("agent_dir", FeatureKind.CATEGORICAL, values=DIRECTIONS),
+    ]
+
+
+def _front_features() -> list[Feature]:
+    return [
+        Feature("front_type", FeatureKind.CATEGORICAL, values=OBJECT_TYPES, base=False),
+        Feature("front_color", FeatureKind.CATEGORICAL, values=FRONT_COLORS, base=False),
+        Feature("front_state", FeatureKind.CATEGORICAL, values=FRONT_STATES, base=False),
+    ]
+
+
+def _slot_features(slot: ObjectSlot, size: int) -> list[Feature]:
+    feats = [
+        Feature(slot.x_feature, FeatureKind.ORDINAL, 0, size - 1),
+        Feature(slot.y_feature, FeatureKind.ORDINAL, 0, size - 1),
+    ]
+    if slot.state_feature:
+        feats.append(Feature(slot.state_feature, FeatureKind.CATEGORICAL, values=DOOR_STATES))
+    return feats
+
+
+def navigation_schema(name: str, size: int = 8) -> FeatureSchema:
+    """Schema for envs with nothing to carry (Empty, LavaShortcutMaze): pose + front cell."""
+    return FeatureSchema(name, tuple(_agent_features(size) + _front_features()))
+
+
+def doorkey_schema(size: int = 8) -> FeatureSchema:
+    """Schema for DoorKeyChange: pose, inventory, two keys, one yellow door, front cell."""
+    slots = (
+        ObjectSlot("yellow_key", "key", "yellow", "yellow_key_x", "yellow_key_y"),
+        ObjectSlot("blue_key", "key", "blue", "blue_key_x", "blue_key_y"),
+        ObjectSlot("door", "door", "yellow", "door_x", "door_y", "door_state"),
+    )
+    carry_values = ("nothing",) + tuple(s.label for s in slots if s.type == "key")
+    feats = _agent_features(size) + [Feature("carrying", FeatureKind.CATEGORICAL, values=carry_values)]
+    for slot in slots:
+        feats += _slot_features(slot, size)
+    return FeatureSchema("doorkey", tuple(feats + _front_features()), slots)
+
+
+def stack_states(states: Iterable[np.ndarray]) -> np.ndarray:
+    """(N, F) array from N states, in ``STATE_DTYPE``."""
+    return np.asarray(list(states), dtype=STATE_DTYPE)
