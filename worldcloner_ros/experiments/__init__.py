@@ -1,0 +1,1 @@
+"""In-process experiment runners that reproduce the paper's table and figures."""
