@@ -23,6 +23,7 @@ Conventions (documented in docs/symbolic_state.md):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cache, cached_property
 from enum import Enum
 from typing import Any, Iterable, Mapping
 
@@ -150,6 +151,11 @@ class FeatureSchema:
     def feature(self, name: str) -> Feature:
         return self.features[self.index(name)]
 
+    @cached_property
+    def state_index(self) -> "StateIndex":
+        """Feature positions of the agent, inventory, slots and front cell (computed once)."""
+        return StateIndex.of(self)
+
     @property
     def base_mask(self) -> np.ndarray:
         """Boolean mask of base features (those effects change)."""
@@ -195,6 +201,68 @@ class FeatureSchema:
             data["name"],
             tuple(Feature.from_json(f) for f in data["features"]),
             tuple(ObjectSlot(**s) for s in data.get("slots", ())),
+        )
+
+
+@dataclass(frozen=True)
+class KeyIndex:
+    """Where one key slot lives in a state: position features and its ``carrying`` code."""
+
+    slot: ObjectSlot
+    x: int
+    y: int
+    carry_code: int
+
+
+@dataclass(frozen=True)
+class DoorIndex:
+    """Where one door slot lives in a state: position and state features."""
+
+    slot: ObjectSlot
+    x: int
+    y: int
+    state: int
+
+
+@dataclass(frozen=True)
+class StateIndex:
+    """Feature positions a schema's consumers (extraction, renderer, dynamics) index by.
+
+    ``carrying`` is None for schemas without an inventory; ``front_*`` are None for schemas
+    without front-cell features.
+    """
+
+    agent_x: int
+    agent_y: int
+    agent_dir: int
+    carrying: int | None
+    keys: tuple[KeyIndex, ...]
+    doors: tuple[DoorIndex, ...]
+    front_type: int | None
+    front_color: int | None
+    front_state: int | None
+
+    @classmethod
+    def of(cls, schema: FeatureSchema) -> "StateIndex":
+        names = set(schema.names)
+
+        def optional(name: str) -> int | None:
+            return schema.index(name) if name in names else None
+
+        carrying = optional("carrying")
+        carry_values = schema.features[carrying].values if carrying is not None else ()
+        keys, doors = [], []
+        for slot in schema.slots:
+            x, y = schema.index(slot.x_feature), schema.index(slot.y_feature)
+            if slot.state_feature:
+                doors.append(DoorIndex(slot, x, y, schema.index(slot.state_feature)))
+            else:
+                if slot.label not in carry_values:
+                    raise ValueError(f"schema {schema.name!r}: key slot {slot.name!r} has no 'carrying' value {slot.label!r}")
+                keys.append(KeyIndex(slot, x, y, carry_values.index(slot.label)))
+        return cls(
+            schema.index("agent_x"), schema.index("agent_y"), schema.index("agent_dir"), carrying,
+            tuple(keys), tuple(doors), optional("front_type"), optional("front_color"), optional("front_state"),
         )
 
 
@@ -281,11 +349,13 @@ def _slot_features(slot: ObjectSlot, size: int) -> list[Feature]:
     return feats
 
 
+@cache
 def navigation_schema(name: str, size: int = 8) -> FeatureSchema:
     """Schema for envs with nothing to carry (Empty, LavaShortcutMaze): pose + front cell."""
     return FeatureSchema(name, tuple(_agent_features(size) + _front_features()))
 
 
+@cache
 def doorkey_schema(size: int = 8) -> FeatureSchema:
     """Schema for DoorKeyChange: pose, inventory, two keys, one yellow door, front cell."""
     slots = (

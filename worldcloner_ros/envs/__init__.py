@@ -1,0 +1,61 @@
+"""NovGrid novelty environments, their symbolic state and the fast observation path.
+
+Importing this package registers the gymnasium ids in :data:`ENV_IDS`.
+"""
+
+from worldcloner_ros.envs.features import (
+    STATE_DTYPE,
+    Feature,
+    FeatureKind,
+    FeatureSchema,
+    Layout,
+    ObjectSlot,
+    Outcome,
+    StateIndex,
+    doorkey_schema,
+    navigation_schema,
+    stack_states,
+)
+from worldcloner_ros.envs.novgrid import (
+    ENV_IDS,
+    DoorKeyChangeEnv,
+    Dynamics,
+    EmptyNovEnv,
+    LavaHurtsEnv,
+    LavaProofEnv,
+    LavaShortcutMazeEnv,
+    NovGridEnv,
+    NoveltySchedule,
+    register_envs,
+)
+from worldcloner_ros.envs.symbolic import derive_features, extract_layout, extract_state, minigrid_reward
+
+register_envs()
+
+__all__ = [
+    "ENV_IDS",
+    "STATE_DTYPE",
+    "DoorKeyChangeEnv",
+    "Dynamics",
+    "EmptyNovEnv",
+    "Feature",
+    "FeatureKind",
+    "FeatureSchema",
+    "LavaHurtsEnv",
+    "LavaProofEnv",
+    "LavaShortcutMazeEnv",
+    "Layout",
+    "NovGridEnv",
+    "NoveltySchedule",
+    "ObjectSlot",
+    "Outcome",
+    "StateIndex",
+    "derive_features",
+    "doorkey_schema",
+    "extract_layout",
+    "extract_state",
+    "minigrid_reward",
+    "navigation_schema",
+    "register_envs",
+    "stack_states",
+]

@@ -1,0 +1,262 @@
+"""NovGrid-style novelty environments on gymnasium 1.x + minigrid 3.x.
+
+Each environment is a MiniGrid env whose *dynamics* switch once, when novelty is injected:
+the world looks the same before and after, only what actions do changes. What switches is
+captured by :class:`Dynamics`, shared with the fast symbolic core (``fast.py``) so both
+implementations read the same facts.
+
+Novelty is injected after ``novelty_episode`` finished episodes, after ``novelty_step`` total
+env steps, or on demand with :meth:`NovGridEnv.inject_novelty`; whichever comes first. The
+check runs after every step, so a step-count injection can fall mid-episode (the next step
+already follows the new dynamics) and an episode-count injection takes effect from the next
+episode on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, SupportsFloat
+
+from minigrid.core.actions import Actions
+from minigrid.core.grid import Grid
+from minigrid.core.mission import MissionSpace
+from minigrid.core.world_object import Door, Goal, Key, Lava, Wall
+from minigrid.minigrid_env import MiniGridEnv
+
+from worldcloner_ros.envs.features import FeatureSchema, doorkey_schema, navigation_schema
+
+#: Side length of every NovGrid env (walls included).
+GRID_SIZE = 8
+#: The paper's episode limit: ``10 * size**2`` steps (640 for 8x8).
+MAX_STEPS_PER_CELL = 10
+
+#: The LavaShortcutMaze layout, one string per row (y), one character per column (x):
+#: ``W`` wall, ``L`` lava, ``G`` goal, ``A`` agent start, ``.`` floor.
+LAVA_MAZE_ROWS: tuple[str, ...] = (
+    "WWWWWWWW",
+    "W...W..W",
+    "W.W.W..W",
+    "W.W.W..W",
+    "W.W.W..W",
+    "W.W....W",
+    "WALLLLGW",
+    "WWWWWWWW",
+)
+
+
+def max_steps_for(size: int) -> int:
+    """MiniGrid step limit the paper uses for a ``size`` x ``size`` grid."""
+    return MAX_STEPS_PER_CELL * size**2
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """The facts novelty can change: whether lava kills, which key colour unlocks doors."""
+
+    lava_deadly: bool = True
+    door_key_color: str = "yellow"
+
+
+@dataclass(frozen=True)
+class NoveltySchedule:
+    """When novelty is due: after N finished episodes and/or N total steps (None = never)."""
+
+    novelty_episode: int | None = None
+    novelty_step: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("novelty_episode", "novelty_step"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+                raise ValueError(f"{name} must be a non-negative int or None, got {value!r}")
+
+    def due(self, total_steps: int, total_episodes: int) -> bool:
+        """True once either threshold has been reached."""
+        by_episode = self.novelty_episode is not None and total_episodes >= self.novelty_episode
+        by_step = self.novelty_step is not None and total_steps >= self.novelty_step
+        return by_episode or by_step
+
+
+class NoveltyDoor(Door):
+    """A locked door whose required key colour is the env's current :class:`Dynamics`.
+
+    It keeps its own colour (and so its look) when the required key changes.
+    """
+
+    def toggle(self, env: MiniGridEnv, pos: tuple[int, int]) -> bool:
+        if self.is_locked:
+            carrying = env.carrying
+            if isinstance(carrying, Key) and carrying.color == env.dynamics.door_key_color:
+                self.is_locked = False
+                self.is_open = True
+                return True
+            return False
+        self.is_open = not self.is_open
+        return True
+
+
+class NovGridEnv(MiniGridEnv):
+    """MiniGrid env with one novelty switch between ``PRE_NOVELTY`` and ``POST_NOVELTY``."""
+
+    PRE_NOVELTY: ClassVar[Dynamics] = Dynamics()
+    POST_NOVELTY: ClassVar[Dynamics] = Dynamics()
+    MISSION: ClassVar[str] = "get to the green goal square"
+
+    def __init__(
+        self,
+        novelty_episode: int | None = None,
+        novelty_step: int | None = None,
+        size: int = GRID_SIZE,
+        max_steps: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self.schedule = NoveltySchedule(novelty_episode, novelty_step)
+        self.novelty_injected = False
+        self.total_steps = 0
+        self.total_episodes = 0
+        super().__init__(
+            mission_space=MissionSpace(mission_func=lambda: self.MISSION),
+            grid_size=size,
+            max_steps=max_steps_for(size) if max_steps is None else max_steps,
+            see_through_walls=False,
+            **kwargs,
+        )
+        self._inject_if_due()
+
+    @property
+    def feature_schema(self) -> FeatureSchema:
+        raise NotImplementedError
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """The dynamics in force now."""
+        return self.POST_NOVELTY if self.novelty_injected else self.PRE_NOVELTY
+
+    def inject_novelty(self) -> None:
+        """Switch to the post-novelty dynamics now (idempotent)."""
+        self.novelty_injected = True
+
+    def _inject_if_due(self) -> None:
+        if not self.novelty_injected and self.schedule.due(self.total_steps, self.total_episodes):
+            self.inject_novelty()
+
+    def step(self, action: int) -> tuple[dict[str, Any], SupportsFloat, bool, bool, dict[str, Any]]:
+        front = self.grid.get(*self.front_pos)
+        obs, reward, terminated, truncated, info = super().step(action)
+        if action == Actions.forward and isinstance(front, Lava) and not self.dynamics.lava_deadly:
+            terminated = False  # harmless lava: the agent stands on it and the episode goes on
+        self.total_steps += 1
+        if terminated or truncated:
+            self.total_episodes += 1
+        self._inject_if_due()
+        return obs, reward, terminated, truncated, info
+
+    def _gen_grid(self, width: int, height: int) -> None:
+        raise NotImplementedError
+
+
+class DoorKeyChangeEnv(NovGridEnv):
+    """DoorKey with a yellow and a blue key and one locked yellow door (delta novelty).
+
+    Pre-novelty only the yellow key unlocks the door, post-novelty only the blue one.
+    """
+
+    POST_NOVELTY = Dynamics(door_key_color="blue")
+    MISSION = "use the key to open the door and then get to the goal"
+
+    @property
+    def feature_schema(self) -> FeatureSchema:
+        return doorkey_schema(self.width)
+
+    def _gen_grid(self, width: int, height: int) -> None:
+        self.grid = Grid(width, height)
+        self.grid.wall_rect(0, 0, width, height)
+        self.put_obj(Goal(), width - 2, height - 2)
+        split_x = self._rand_int(2, width - 2)
+        self.grid.vert_wall(split_x, 0)
+        self.place_agent(size=(split_x, height))
+        door_y = self._rand_int(1, height - 2)
+        self.put_obj(NoveltyDoor("yellow", is_locked=True), split_x, door_y)
+        self.place_obj(obj=Key("yellow"), top=(0, 0), size=(split_x, height))
+        self.place_obj(obj=Key("blue"), top=(0, 0), size=(split_x, height))
+        self.mission = self.MISSION
+
+
+class LavaShortcutMazeEnv(NovGridEnv):
+    """The fixed lava maze: a long safe path (19-21 steps) and a lava shortcut (5-7 steps)."""
+
+    @property
+    def feature_schema(self) -> FeatureSchema:
+        return navigation_schema("lava_maze", self.width)
+
+    def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("size", len(LAVA_MAZE_ROWS))
+        if kwargs["size"] != len(LAVA_MAZE_ROWS):
+            raise ValueError(f"LavaShortcutMaze has a fixed {len(LAVA_MAZE_ROWS)}x{len(LAVA_MAZE_ROWS)} layout, got size={kwargs['size']}")
+        super().__init__(**kwargs)
+
+    def _gen_grid(self, width: int, height: int) -> None:
+        self.grid = Grid(width, height)
+        cell_objects = {"W": Wall, "L": Lava, "G": Goal}
+        for y, row in enumerate(LAVA_MAZE_ROWS):
+            for x, char in enumerate(row):
+                if char in cell_objects:
+                    self.put_obj(cell_objects[char](), x, y)
+                elif char == "A":
+                    self.agent_pos = (x, y)
+        self.agent_dir = self._rand_int(0, 4)
+        self.mission = self.MISSION
+
+
+class LavaProofEnv(LavaShortcutMazeEnv):
+    """Shortcut novelty: lava is deadly before novelty and harmless after."""
+
+    PRE_NOVELTY = Dynamics(lava_deadly=True)
+    POST_NOVELTY = Dynamics(lava_deadly=False)
+
+
+class LavaHurtsEnv(LavaShortcutMazeEnv):
+    """Barrier novelty: lava is harmless before novelty and deadly after."""
+
+    PRE_NOVELTY = Dynamics(lava_deadly=False)
+    POST_NOVELTY = Dynamics(lava_deadly=True)
+
+
+class EmptyNovEnv(NovGridEnv):
+    """MiniGrid Empty (start top-left facing right, goal bottom-right); novelty changes nothing.
+
+    Used for the rule learner's accuracy curve (paper Figure 5).
+    """
+
+    AGENT_START = (1, 1)
+    AGENT_START_DIR = 0
+
+    @property
+    def feature_schema(self) -> FeatureSchema:
+        return navigation_schema("empty", self.width)
+
+    def _gen_grid(self, width: int, height: int) -> None:
+        self.grid = Grid(width, height)
+        self.grid.wall_rect(0, 0, width, height)
+        self.put_obj(Goal(), width - 2, height - 2)
+        self.agent_pos = self.AGENT_START
+        self.agent_dir = self.AGENT_START_DIR
+        self.mission = self.MISSION
+
+
+#: Registered gymnasium ids and their env classes.
+ENV_IDS: dict[str, type[NovGridEnv]] = {
+    "NovGrid-DoorKeyChange-8x8-v0": DoorKeyChangeEnv,
+    "NovGrid-LavaProof-8x8-v0": LavaProofEnv,
+    "NovGrid-LavaHurts-8x8-v0": LavaHurtsEnv,
+    "NovGrid-Empty-8x8-v0": EmptyNovEnv,
+}
+
+
+def register_envs() -> None:
+    """Register every NovGrid id with gymnasium (idempotent)."""
+    import gymnasium
+
+    for env_id, cls in ENV_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(env_id, entry_point=f"{cls.__module__}:{cls.__name__}")

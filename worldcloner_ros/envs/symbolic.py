@@ -1,0 +1,146 @@
+"""Between MiniGrid objects and symbolic states: extraction, derived features, reward.
+
+``extract_state`` reads a live MiniGrid env into a state vector, ``extract_layout`` reads the
+episode's static context, and ``derive_features`` recomputes the front-cell features of any
+state (real or imagined) from its base features and the layout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
+from minigrid.core.world_object import Door, Key
+from minigrid.minigrid_env import MiniGridEnv
+
+from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Layout, StateIndex
+
+EMPTY = OBJECT_TO_IDX["empty"]
+UNSEEN = OBJECT_TO_IDX["unseen"]
+WALL = OBJECT_TO_IDX["wall"]
+DOOR = OBJECT_TO_IDX["door"]
+KEY = OBJECT_TO_IDX["key"]
+GOAL = OBJECT_TO_IDX["goal"]
+LAVA = OBJECT_TO_IDX["lava"]
+#: MiniGrid encodings of a free cell and of a wall (also what lies outside the grid).
+EMPTY_CELL: tuple[int, int, int] = (EMPTY, 0, 0)
+WALL_CELL: tuple[int, int, int] = (WALL, COLOR_TO_IDX["grey"], 0)
+#: Door state codes (MiniGrid ``STATE_TO_IDX``).
+DOOR_OPEN = STATE_TO_IDX["open"]
+DOOR_CLOSED = STATE_TO_IDX["closed"]
+DOOR_LOCKED = STATE_TO_IDX["locked"]
+#: ``carrying`` code for an empty inventory.
+CARRY_NOTHING = 0
+#: Direction code -> (dx, dy) as Python ints.
+DIR_DX: tuple[int, ...] = tuple(int(v[0]) for v in DIR_TO_VEC)
+DIR_DY: tuple[int, ...] = tuple(int(v[1]) for v in DIR_TO_VEC)
+
+
+def minigrid_reward(step_count: int, max_steps: int) -> float:
+    """MiniGrid's sparse success reward for reaching the goal on step ``step_count``."""
+    return 1.0 - 0.9 * (step_count / max_steps)
+
+
+def front_codes(cell: tuple[int, int, int]) -> tuple[int, int, int]:
+    """(front_type, front_color, front_state) codes for a cell's MiniGrid encoding.
+
+    Colour is ``"none"`` (0) for empty/unseen cells, state is ``"none"`` (0) except on doors.
+    """
+    obj, color, state = cell
+    return obj, (0 if obj in (EMPTY, UNSEEN) else color + 1), (state + 1 if obj == DOOR else 0)
+
+
+def door_code(door: Door) -> int:
+    """MiniGrid's state code of a door object."""
+    return int(door.encode()[2])
+
+
+def extract_layout(env: MiniGridEnv) -> Layout:
+    """The episode's static context: every cell except keys and doors (those are features)."""
+    env = env.unwrapped
+    static = np.empty((env.width, env.height, 3), dtype=np.uint8)
+    static[:] = EMPTY_CELL
+    for x in range(env.width):
+        for y in range(env.height):
+            cell = env.grid.get(x, y)
+            if cell is not None and not isinstance(cell, (Key, Door)):
+                static[x, y] = cell.encode()
+    return Layout(env.feature_schema, static, env.max_steps, env.agent_view_size, env.see_through_walls)
+
+
+def _find_object(env: MiniGridEnv, obj_type: type, color: str) -> tuple[int, int] | None:
+    for x in range(env.width):
+        for y in range(env.height):
+            cell = env.grid.get(x, y)
+            if isinstance(cell, obj_type) and cell.color == color:
+                return x, y
+    return None
+
+
+def extract_state(env: MiniGridEnv) -> np.ndarray:
+    """The symbolic state (F,) of a live NovGrid env, front-cell features included."""
+    env = env.unwrapped
+    schema: FeatureSchema = env.feature_schema
+    index = schema.state_index
+    state = np.zeros(len(schema), dtype=STATE_DTYPE)
+    ax, ay = (int(v) for v in env.agent_pos)
+    state[index.agent_x], state[index.agent_y], state[index.agent_dir] = ax, ay, int(env.agent_dir)
+    carried = env.carrying
+    if index.carrying is not None:
+        state[index.carrying] = CARRY_NOTHING
+    elif carried is not None:
+        raise ValueError(f"schema {schema.name!r} has no 'carrying' feature but the agent carries a {carried.color} {carried.type}")
+    for key in index.keys:
+        if isinstance(carried, Key) and carried.color == key.slot.color:
+            state[index.carrying] = key.carry_code
+            pos = (ax, ay)
+        else:
+            pos = _find_object(env, Key, key.slot.color)
+            if pos is None:
+                raise ValueError(f"no {key.slot.label} in the grid and not carried")
+        state[key.x], state[key.y] = pos
+    for door in index.doors:
+        pos = _find_object(env, Door, door.slot.color)
+        if pos is None:
+            raise ValueError(f"no {door.slot.label} in the grid")
+        state[door.x], state[door.y] = pos
+        state[door.state] = door_code(env.grid.get(*pos))
+    fx, fy = env.front_pos
+    front = env.grid.get(int(fx), int(fy))
+    _set_front(state, index, EMPTY_CELL if front is None else front.encode())
+    return state
+
+
+def _set_front(state: np.ndarray, index: StateIndex, cell: tuple[int, int, int]) -> None:
+    if index.front_type is not None:
+        state[index.front_type], state[index.front_color], state[index.front_state] = front_codes(cell)
+
+
+def cell_at(state: np.ndarray, layout: Layout, index: StateIndex, x: int, y: int) -> tuple[int, int, int]:
+    """MiniGrid encoding of world cell (x, y) in ``state``: slot objects over the static grid.
+
+    Cells outside the grid read as walls (as MiniGrid's view does). A carried key is not in
+    any cell.
+    """
+    if not (0 <= x < layout.width and 0 <= y < layout.height):
+        return WALL_CELL
+    for door in index.doors:
+        if state[door.x] == x and state[door.y] == y:
+            return DOOR, COLOR_TO_IDX[door.slot.color], int(state[door.state])
+    carrying = state[index.carrying] if index.carrying is not None else CARRY_NOTHING
+    for key in index.keys:
+        if carrying != key.carry_code and state[key.x] == x and state[key.y] == y:
+            return KEY, COLOR_TO_IDX[key.slot.color], 0
+    obj, color, st = layout.static[x, y]
+    return int(obj), int(color), int(st)
+
+
+def derive_features(state: np.ndarray, layout: Layout) -> np.ndarray:
+    """A copy of ``state`` with the derived (front-cell) features recomputed from ``layout``."""
+    out = np.array(state, dtype=STATE_DTYPE, copy=True)
+    index = layout.schema.state_index
+    if out.shape != (len(layout.schema),):
+        raise ValueError(f"state has shape {out.shape}, expected ({len(layout.schema)},) for schema {layout.schema.name!r}")
+    d = int(out[index.agent_dir])
+    fx, fy = int(out[index.agent_x]) + DIR_DX[d], int(out[index.agent_y]) + DIR_DY[d]
+    _set_front(out, index, cell_at(out, layout, index, fx, fy))
+    return out
