@@ -1,0 +1,390 @@
+"""The wire codec: every payload the nodes exchange, encoded and decoded in one place.
+
+Each payload is a JSON object in a ``std_msgs/String`` (or a service reply's ``message``) that
+carries ``"schema": "<name>/<version>"`` and validates against
+``msg_schemas/<name>.schema.json`` on encode and on decode. Numeric arrays travel as
+base64 of their little-endian bytes (see ``common.schema.json``): a 32-copy transition batch is
+then ~15 KB and validates in well under a millisecond, where nested integer lists would cost
+thousands of per-item checks. Nodes never build or parse JSON themselves.
+
+A rejected payload raises :class:`WireError` whose ``kind`` is what the diagnostics count and
+whose message names the schema, the field and what was expected.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass
+from enum import Enum
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from jsonschema import Draft202012Validator
+from minigrid.core.actions import Actions
+
+#: Version of every payload schema this codec speaks.
+WIRE_VERSION = 1
+#: MiniGrid's discrete actions are 0..NUM_ACTIONS-1.
+NUM_ACTIONS = len(Actions)
+#: The shared definitions file (not a payload).
+COMMON_SCHEMA = "common"
+_SCHEMA_SUFFIX = ".schema.json"
+_URN_PREFIX = "urn:worldcloner:msg:"
+_PACKAGE = "worldcloner_ros"
+
+
+class RejectKind(str, Enum):
+    """Why a payload was rejected; each kind is one diagnostics counter."""
+
+    MALFORMED_JSON = "malformed_json"
+    SCHEMA_VERSION = "wrong_schema_version"
+    SCHEMA_INVALID = "schema_invalid"
+    CONTENT = "invalid_content"
+    ENV_ID = "unknown_env_id"
+    BATCH_SIZE = "wrong_batch_size"
+    SEQUENCE = "out_of_sequence"
+
+
+class WireError(ValueError):
+    """A payload that does not honour the wire contract."""
+
+    def __init__(self, kind: RejectKind, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+def schema_dir() -> Path:
+    """Where the ``*.schema.json`` files are: the source tree, else the installed share dir."""
+    source = Path(__file__).resolve().parents[2] / "msg_schemas"
+    if source.is_dir():
+        return source
+    from ament_index_python.packages import get_package_share_directory  # only for installed copies
+
+    return Path(get_package_share_directory(_PACKAGE)) / "msg_schemas"
+
+
+class Codec:
+    """Validators for every schema in a directory, with encode/decode by payload name."""
+
+    def __init__(self, directory: Path | None = None) -> None:
+        directory = directory or schema_dir()
+        documents = {p.name[: -len(_SCHEMA_SUFFIX)]: json.loads(p.read_text()) for p in sorted(directory.glob("*" + _SCHEMA_SUFFIX))}
+        if not documents:
+            raise FileNotFoundError(f"no *{_SCHEMA_SUFFIX} files in {directory}")
+        definitions = documents.get(COMMON_SCHEMA, {}).get("$defs", {})
+        # Shared definitions are inlined once here: resolving $ref per message doubles the cost.
+        self._validators = {
+            name: Draft202012Validator(_inline_common_refs(doc, definitions))
+            for name, doc in documents.items() if name != COMMON_SCHEMA
+        }
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(sorted(self._validators))
+
+    def schema(self, name: str) -> dict[str, Any]:
+        return self._validator(name).schema
+
+    def _validator(self, name: str) -> Draft202012Validator:
+        try:
+            return self._validators[name]
+        except KeyError:
+            raise KeyError(f"no wire schema {name!r}; known: {self.names}") from None
+
+    def validate(self, name: str, payload: Any) -> None:
+        """Raise :class:`WireError` unless ``payload`` is a valid ``name`` payload."""
+        validator = self._validator(name)
+        expected = f"{name}/{WIRE_VERSION}"
+        if not isinstance(payload, dict):
+            raise WireError(RejectKind.SCHEMA_INVALID, f"{expected}: expected a JSON object, got {type(payload).__name__}")
+        if payload.get("schema") != expected:
+            raise WireError(RejectKind.SCHEMA_VERSION, f"expected \"schema\": {expected!r}, got {payload.get('schema')!r}")
+        error = next(iter(sorted(validator.iter_errors(payload), key=lambda e: list(e.absolute_path))), None)
+        if error is not None:
+            where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path).lstrip(".") or "(top level)"
+            raise WireError(RejectKind.SCHEMA_INVALID, f"{expected} field {where}: {_short(error.message)}")
+
+    def encode(self, name: str, payload: Mapping[str, Any]) -> str:
+        """Stamp ``"schema"``, validate and serialise (a failure here is a bug in the sender)."""
+        stamped = {"schema": f"{name}/{WIRE_VERSION}", **payload}
+        self.validate(name, stamped)
+        return json.dumps(stamped, separators=(",", ":"))
+
+    def decode(self, name: str, text: str) -> dict[str, Any]:
+        """Parse and validate a received ``name`` payload."""
+        try:
+            payload = json.loads(text)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+            raise WireError(RejectKind.MALFORMED_JSON, f"{name}/{WIRE_VERSION}: malformed JSON ({exc})") from None
+        self.validate(name, payload)
+        return payload
+
+
+def _inline_common_refs(node: Any, definitions: Mapping[str, Any]) -> Any:
+    """``node`` with every ``{"$ref": "urn:worldcloner:msg:common#/$defs/X", ...}`` replaced by X
+    (sibling keywords such as ``description`` kept)."""
+    if isinstance(node, list):
+        return [_inline_common_refs(item, definitions) for item in node]
+    if not isinstance(node, dict):
+        return node
+    ref = node.get("$ref", "")
+    prefix = f"{_URN_PREFIX}{COMMON_SCHEMA}#/$defs/"
+    if ref.startswith(prefix):
+        name = ref[len(prefix):]
+        if name not in definitions:
+            raise KeyError(f"{ref!r}: no definition {name!r} in {COMMON_SCHEMA}{_SCHEMA_SUFFIX}")
+        merged = {**definitions[name], **{k: v for k, v in node.items() if k != "$ref"}}
+        return _inline_common_refs(merged, definitions)
+    return {key: _inline_common_refs(value, definitions) for key, value in node.items()}
+
+
+@lru_cache(maxsize=1)
+def default_codec() -> Codec:
+    """The codec over the package's own ``msg_schemas/`` (built once per process)."""
+    return Codec()
+
+
+def _short(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+# -- numeric arrays ---------------------------------------------------------------------------
+
+
+def encode_array(array: np.ndarray) -> dict[str, Any]:
+    """``{"dtype", "shape", "data"}`` with the little-endian bytes in base64."""
+    array = np.ascontiguousarray(array)
+    little = array.astype(array.dtype.newbyteorder("<"), copy=False)
+    return {"dtype": array.dtype.name, "shape": list(array.shape), "data": base64.b64encode(little.tobytes()).decode("ascii")}
+
+
+def decode_array(obj: Mapping[str, Any], where: str, dtype: str, shape: Sequence[int | None]) -> np.ndarray:
+    """The array in ``obj``, checked to be ``dtype`` with ``shape`` (``None`` = any length)."""
+    if obj["dtype"] != dtype:
+        raise WireError(RejectKind.CONTENT, f"{where}: dtype {obj['dtype']!r}, expected {dtype!r}")
+    got = tuple(obj["shape"])
+    if len(got) != len(shape) or any(want is not None and g != want for g, want in zip(got, shape)):
+        want_text = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise WireError(RejectKind.CONTENT, f"{where}: shape {got}, expected {want_text}")
+    try:
+        raw = base64.b64decode(obj["data"], validate=True)
+    except ValueError as exc:
+        raise WireError(RejectKind.CONTENT, f"{where}: bad base64 ({exc})") from None
+    np_dtype = np.dtype(dtype).newbyteorder("<")
+    if len(raw) != np_dtype.itemsize * int(np.prod(got, dtype=np.int64)):
+        raise WireError(RejectKind.CONTENT, f"{where}: {len(raw)} bytes do not fill shape {got} of {dtype}")
+    array = np.frombuffer(raw, dtype=np_dtype).reshape(got).astype(dtype)
+    if dtype == "float32" and not np.all(np.isfinite(array)):
+        raise WireError(RejectKind.CONTENT, f"{where}: non-finite value")
+    return array
+
+
+# -- the payloads -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """What a receiver knows about the world it serves, to check payloads against."""
+
+    env_id: str
+    num_envs: int | None = None
+    num_features: int | None = None
+    state_lows: np.ndarray | None = None
+    state_highs: np.ndarray | None = None
+
+    def check_env(self, name: str, env_id: str, num_envs: int) -> None:
+        if env_id != self.env_id:
+            raise WireError(RejectKind.ENV_ID, f"{name}: unknown env id {env_id!r}, this node serves {self.env_id!r}")
+        if self.num_envs is not None and num_envs != self.num_envs:
+            raise WireError(RejectKind.BATCH_SIZE, f"{name}: batch of {num_envs} env copies, expected {self.num_envs}")
+
+    def check_states(self, where: str, states: np.ndarray) -> None:
+        if self.state_lows is None or self.state_highs is None:
+            return
+        bad = np.argwhere((states < self.state_lows) | (states > self.state_highs))
+        if len(bad):
+            row, col = (int(v) for v in bad[0])
+            raise WireError(
+                RejectKind.CONTENT,
+                f"{where}[{row}][{col}]: value {int(states[row, col])} outside {int(self.state_lows[col])}..{int(self.state_highs[col])}",
+            )
+
+
+@dataclass(frozen=True)
+class ActionBatch:
+    """One action per env copy; ``seq`` is the transition batch it asks for."""
+
+    seq: int
+    env_id: str
+    actions: np.ndarray
+
+    NAME = "action_batch"
+
+    def to_wire(self, codec: Codec) -> str:
+        return codec.encode(self.NAME, {"seq": int(self.seq), "env_id": self.env_id, "actions": [int(a) for a in self.actions]})
+
+    @classmethod
+    def from_wire(cls, codec: Codec, text: str, expect: Expectation) -> "ActionBatch":
+        payload = codec.decode(cls.NAME, text)
+        expect.check_env(cls.NAME, payload["env_id"], len(payload["actions"]))
+        return cls(int(payload["seq"]), payload["env_id"], np.asarray(payload["actions"], dtype=np.int64))
+
+
+#: (field, dtype, shape-after-N) of the per-copy arrays of a transition batch; F = features.
+_F = "F"
+_TRANSITION_ARRAYS: tuple[tuple[str, str, tuple[Any, ...]], ...] = (
+    ("prior_states", "int32", (_F,)),
+    ("actions", "int32", ()),
+    ("next_states", "int32", (_F,)),
+    ("rewards", "float32", ()),
+    ("terminated", "bool", ()),
+    ("goal_reached", "bool", ()),
+    ("truncated", "bool", ()),
+    ("obs", "uint8", (None, None, 3)),
+    ("episode_returns", "float32", ()),
+    ("episode_lengths", "int32", ()),
+    ("episode_index", "int64", ()),
+    ("step_index", "int64", ()),
+)
+
+
+@dataclass(frozen=True)
+class TransitionBatch:
+    """One lockstep step of N copies as it travels; rows ``done_rows`` also carry
+    ``terminal_obs`` and ``new_layouts`` (static grids of the episodes that start there)."""
+
+    seq: int
+    session: str
+    env_id: str
+    novelty_injected: bool
+    total_steps: int
+    total_episodes: int
+    prior_states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    goal_reached: np.ndarray
+    truncated: np.ndarray
+    obs: np.ndarray
+    terminal_obs: np.ndarray
+    new_layouts: np.ndarray
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    episode_index: np.ndarray
+    step_index: np.ndarray
+
+    NAME = "transition_batch"
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+    @property
+    def done_rows(self) -> np.ndarray:
+        return np.flatnonzero(self.done)
+
+    @classmethod
+    def from_step(cls, step: Any, *, seq: int, session: str, env_id: str, total_steps: int, total_episodes: int, new_layouts: np.ndarray) -> "TransitionBatch":
+        """Wrap a ``BatchStep``; ``new_layouts`` are the static grids of the done rows' new episodes."""
+        done = np.asarray(step.terminated) | np.asarray(step.truncated)
+        typed = {name: np.asarray(getattr(step, name)).astype(dtype, copy=False) for name, dtype, _ in _TRANSITION_ARRAYS}
+        return cls(
+            seq=seq, session=session, env_id=env_id, novelty_injected=bool(step.novelty_injected),
+            total_steps=int(total_steps), total_episodes=int(total_episodes),
+            terminal_obs=np.asarray(step.terminal_obs, dtype=np.uint8)[done],
+            new_layouts=np.asarray(new_layouts, dtype=np.uint8), **typed,
+        )
+
+    def to_wire(self, codec: Codec) -> str:
+        payload: dict[str, Any] = {
+            "seq": int(self.seq), "session": self.session, "env_id": self.env_id,
+            "novelty_injected": bool(self.novelty_injected),
+            "total_steps": int(self.total_steps), "total_episodes": int(self.total_episodes),
+            "terminal_obs": encode_array(self.terminal_obs), "new_layouts": encode_array(self.new_layouts),
+        }
+        payload.update({name: encode_array(getattr(self, name)) for name, _, _ in _TRANSITION_ARRAYS})
+        return codec.encode(self.NAME, payload)
+
+    @classmethod
+    def from_wire(cls, codec: Codec, text: str, expect: Expectation) -> "TransitionBatch":
+        payload = codec.decode(cls.NAME, text)
+        num_envs = int(payload["actions"]["shape"][0]) if payload["actions"]["shape"] else -1
+        expect.check_env(cls.NAME, payload["env_id"], num_envs)
+        arrays: dict[str, np.ndarray] = {}
+        for name, dtype, tail in _TRANSITION_ARRAYS:
+            shape = (num_envs,) + tuple(expect.num_features if t == _F else t for t in tail)
+            arrays[name] = decode_array(payload[name], f"{cls.NAME} field {name}", dtype, shape)
+        obs_shape = arrays["obs"].shape[1:]
+        done_count = int(np.count_nonzero(arrays["terminated"] | arrays["truncated"]))
+        terminal_obs = decode_array(payload["terminal_obs"], f"{cls.NAME} field terminal_obs", "uint8", (done_count,) + obs_shape)
+        new_layouts = decode_array(payload["new_layouts"], f"{cls.NAME} field new_layouts", "uint8", (done_count, None, None, 3))
+        for name in ("prior_states", "next_states"):
+            expect.check_states(f"{cls.NAME} field {name}", arrays[name])
+        if np.any((arrays["actions"] < 0) | (arrays["actions"] >= NUM_ACTIONS)):
+            raise WireError(RejectKind.CONTENT, f"{cls.NAME} field actions: values must be in 0..{NUM_ACTIONS - 1}")
+        if arrays["prior_states"].shape != arrays["next_states"].shape:
+            raise WireError(RejectKind.CONTENT, f"{cls.NAME}: prior_states {arrays['prior_states'].shape} and next_states {arrays['next_states'].shape} differ")
+        return cls(
+            seq=int(payload["seq"]), session=payload["session"], env_id=payload["env_id"],
+            novelty_injected=bool(payload["novelty_injected"]), total_steps=int(payload["total_steps"]),
+            total_episodes=int(payload["total_episodes"]), terminal_obs=terminal_obs, new_layouts=new_layouts, **arrays,
+        )
+
+
+@dataclass(frozen=True)
+class EnvReset:
+    """Reply of env_node's reset service: all a driver needs to start acting."""
+
+    seq: int
+    session: str
+    env_id: str
+    feature_schema: dict[str, Any]
+    max_steps: int
+    agent_view_size: int
+    see_through_walls: bool
+    novelty_injected: bool
+    total_steps: int
+    total_episodes: int
+    obs: np.ndarray
+    states: np.ndarray
+    layouts: np.ndarray
+
+    NAME = "env_reset"
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.obs.shape[0])
+
+    def to_wire(self, codec: Codec) -> str:
+        return codec.encode(self.NAME, {
+            "seq": int(self.seq), "session": self.session, "env_id": self.env_id, "num_envs": self.num_envs,
+            "feature_schema": self.feature_schema, "max_steps": int(self.max_steps),
+            "agent_view_size": int(self.agent_view_size), "see_through_walls": bool(self.see_through_walls),
+            "novelty_injected": bool(self.novelty_injected), "total_steps": int(self.total_steps),
+            "total_episodes": int(self.total_episodes), "obs": encode_array(self.obs.astype(np.uint8)),
+            "states": encode_array(self.states.astype(np.int32)), "layouts": encode_array(self.layouts.astype(np.uint8)),
+        })
+
+    @classmethod
+    def from_wire(cls, codec: Codec, text: str, expect: Expectation) -> "EnvReset":
+        payload = codec.decode(cls.NAME, text)
+        n = int(payload["num_envs"])
+        expect.check_env(cls.NAME, payload["env_id"], n)
+        return cls(
+            seq=int(payload["seq"]), session=payload["session"], env_id=payload["env_id"],
+            feature_schema=payload["feature_schema"], max_steps=int(payload["max_steps"]),
+            agent_view_size=int(payload["agent_view_size"]), see_through_walls=bool(payload["see_through_walls"]),
+            novelty_injected=bool(payload["novelty_injected"]), total_steps=int(payload["total_steps"]),
+            total_episodes=int(payload["total_episodes"]),
+            obs=decode_array(payload["obs"], f"{cls.NAME} field obs", "uint8", (n, None, None, 3)),
+            states=decode_array(payload["states"], f"{cls.NAME} field states", "int32", (n, expect.num_features)),
+            layouts=decode_array(payload["layouts"], f"{cls.NAME} field layouts", "uint8", (n, None, None, 3)),
+        )
