@@ -1,0 +1,294 @@
+"""Algorithm 2 as one class: pretrain -> deploy -> adapt, used in-process and by policy_node.
+
+* **pretrain**: PPO learns on the real env copies; the rule model learns from the same
+  transitions.
+* **deploy**: policy and rule model frozen; the novelty detector checks every real
+  transition (in-process mode) or a node reports novelty with :meth:`notify_novelty`.
+* **adapt** (from the novelty event on): the rule model learns again and PPO trains on a
+  mixed rollout buffer, real copies plus imagined copies at mixing ratio ``eta``.
+
+The PPO baseline (``Mode.PPO``) has no detector, no imagination, and keeps learning.
+
+One :meth:`iterate` is one SB3 rollout (``n_steps`` per copy) plus, when learning, one PPO
+update; the phase can switch mid-rollout (at the exact real step of a novelty event) and the
+rollout target (real only, or real + imagined) switches at the next rollout. Counters are
+explicit and separate: ``real_steps``, ``imagined_steps``, ``update_transitions``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from worldcloner_ros.agent.imagined_env import ImaginedEnv, NoRuleChoice, StartState, WorldModelLike
+from worldcloner_ros.agent.policy import PPOConfig, make_ppo
+from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchStepLike, BatchVecEnv, MixedVecEnv, imagined_copies
+from worldcloner_ros.envs import Outcome
+from worldcloner_ros.metrics import UpdateTimeline
+from worldcloner_ros.world_model import NoveltyDetector, RuleModel, UpdateCase
+
+POLICY_FILE = "policy.zip"
+RULES_FILE = "rules.json"
+META_FILE = "meta.json"
+
+
+class Phase(str, Enum):
+    PRETRAIN = "pretrain"
+    DEPLOY = "deploy"
+    ADAPT = "adapt"
+
+
+class Mode(str, Enum):
+    WORLDCLONER = "worldcloner"
+    PPO = "ppo"  # baseline: no detector, no imagination, learning stays on
+
+
+@dataclass
+class AdaptationConfig:
+    """How the agent detects and adapts; defaults are the paper's setting."""
+
+    mode: Mode = Mode.WORLDCLONER
+    eta: float = 0.6  # fraction of real transitions in the update buffer
+    detector_n: int = 2  # consecutive violations/failures before a novelty event
+    no_rule: NoRuleChoice = NoRuleChoice.NO_CHANGE  # imagination where no rule applies
+    focus_prob: float = 0.0  # share of imagined starts drawn from states where the model changed
+    pool_capacity: int = 8192  # recent real post-novelty states imagination starts from
+    adapt_ent_coef: float | None = None  # entropy coefficient during adaptation (None: keep)
+    in_process_world_model: bool = True  # False: a node owns rule learning and detection
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["mode"], out["no_rule"] = self.mode.value, self.no_rule.value
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "AdaptationConfig":
+        data = dict(data)
+        data["mode"], data["no_rule"] = Mode(data["mode"]), NoRuleChoice(data["no_rule"])
+        return cls(**data)
+
+
+class StartStatePool:
+    """Real observed states imagined episodes start from: recent ones, plus "focus" states.
+
+    Focus states are where the world model was just corrected (the novelty event and every
+    rule change after it); ``focus_prob`` of the starts are drawn from them.
+    """
+
+    def __init__(self, capacity: int, focus_prob: float = 0.0) -> None:
+        if capacity < 1 or not 0.0 <= focus_prob <= 1.0:
+            raise ValueError(f"start pool needs capacity >= 1 and focus_prob in [0, 1]; got {capacity}, {focus_prob}")
+        self.capacity, self.focus_prob = capacity, focus_prob
+        self._recent: list[StartState] = []
+        self._focus: list[StartState] = []
+        self._next = 0
+
+    def __len__(self) -> int:
+        return len(self._recent)
+
+    def add(self, start: StartState) -> None:
+        if len(self._recent) < self.capacity:
+            self._recent.append(start)
+        else:
+            self._recent[self._next] = start
+        self._next = (self._next + 1) % self.capacity
+
+    def add_focus(self, start: StartState) -> None:
+        self._focus.append(start)
+        del self._focus[: -self.capacity]
+
+    def sample(self, rng: np.random.Generator) -> StartState:
+        if not self._recent:
+            raise RuntimeError("no real post-novelty state observed yet to start imagination from")
+        source = self._focus if self._focus and rng.random() < self.focus_prob else self._recent
+        return source[int(rng.integers(len(source)))]
+
+
+class _RolloutCallback(BaseCallback):
+    """SB3 needs a callback in collect_rollouts; this one only lets the rollout run."""
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class WorldClonerAgent:
+    """The agent of Algorithm 2 over any batch env (in-process fast env or ROS proxy)."""
+
+    def __init__(self, batch_env: BatchEnvLike, rule_model: WorldModelLike | None = None,
+                 ppo_config: PPOConfig | None = None, adaptation: AdaptationConfig | None = None,
+                 seed: int = 0, policy_path: str | Path | None = None) -> None:
+        self.ppo_config = ppo_config or PPOConfig(num_envs=batch_env.num_envs)
+        self.adaptation = adaptation or AdaptationConfig()
+        self.seed = seed
+        self.real = BatchVecEnv(batch_env)
+        self.real.listeners.append(self._on_real_transitions)
+        self.rule_model = rule_model if rule_model is not None else RuleModel(batch_env.schema)
+        if policy_path is None:
+            self.ppo = make_ppo(self.real, self.ppo_config, seed)
+        else:
+            self.ppo = PPO.load(policy_path, env=self.real, device="cpu")
+            self.ppo.set_random_seed(seed)
+        # SB3's own learn() setup (logger, episode buffer, first reset); then we drive the loop.
+        self.ppo._setup_learn(total_timesteps=0, callback=None, reset_num_timesteps=True)
+        self._callback = _RolloutCallback()
+        self._callback.init_callback(self.ppo)
+        self._real_buffer = self.ppo.rollout_buffer
+        self._rng = np.random.default_rng(seed)
+        self.pool = StartStatePool(self.adaptation.pool_capacity, self.adaptation.focus_prob)
+        self.phase = Phase.PRETRAIN
+        self.detector: NoveltyDetector | None = None
+        self.mixed: MixedVecEnv | None = None
+        self._mixed_buffer: RolloutBuffer | None = None
+        self.imagined_steps_total = 0
+        self.update_transitions = 0
+        self.timeline = UpdateTimeline()
+        self.detections: list[tuple[int, Any]] = []
+        self._set_rule_learning(self._in_process)
+
+    # ------------------------------------------------------------------ counters
+    @property
+    def real_steps(self) -> int:
+        """Real env steps, all copies, all phases."""
+        return self.real.real_steps
+
+    @property
+    def imagined_steps(self) -> int:
+        return self.mixed.imagined_steps if self.mixed is not None else 0
+
+    @property
+    def episodes(self):
+        return self.real.episodes
+
+    @property
+    def _in_process(self) -> bool:
+        return self.adaptation.in_process_world_model and self.adaptation.mode is Mode.WORLDCLONER
+
+    @property
+    def learning(self) -> bool:
+        """Does the policy update after each rollout?"""
+        return self.phase is not Phase.DEPLOY or self.adaptation.mode is Mode.PPO
+
+    # ------------------------------------------------------------------ lifecycle
+    def deploy(self) -> None:
+        """Freeze policy and rule model; in-process mode starts checking for novelty."""
+        if self.phase is not Phase.PRETRAIN:
+            raise RuntimeError(f"deploy() is only valid after pretraining; phase is {self.phase.value}")
+        self.phase = Phase.DEPLOY
+        self._set_rule_learning(False)
+        if self._in_process:
+            self.detector = NoveltyDetector(self.rule_model, n=self.adaptation.detector_n)
+
+    def notify_novelty(self, event: Any, real_step: int | None = None) -> None:
+        """A novelty event (in-process detector or an external one, e.g. rule_model_node): adapt."""
+        self.detections.append((self.real_steps if real_step is None else int(real_step), event))
+        if self.phase is not Phase.DEPLOY or self.adaptation.mode is Mode.PPO:
+            return
+        self.phase = Phase.ADAPT
+        self.detector = None
+        self._set_rule_learning(self._in_process)
+        if self.adaptation.adapt_ent_coef is not None:
+            self.ppo.ent_coef = self.adaptation.adapt_ent_coef
+
+    def set_world_model(self, model: WorldModelLike) -> None:
+        """Swap the world model imagination uses (policy_node: a newer rule set snapshot)."""
+        self.rule_model = model
+        if self.mixed is not None:
+            for env in self.mixed.imagined.envs:
+                env.model = model
+
+    def iterate(self) -> None:
+        """One rollout of ``n_steps`` per copy, then one PPO update if learning."""
+        env, buffer = self._rollout_target()
+        self.ppo.rollout_buffer = buffer
+        self.ppo.collect_rollouts(env, self._callback, buffer, self.ppo_config.n_steps)
+        if self.learning:
+            self.ppo.train()
+            self.update_transitions += buffer.buffer_size * buffer.n_envs
+            self.timeline.add(self.real_steps, self.update_transitions)
+
+    def run(self, real_steps: int, on_iteration: Any = None) -> None:
+        """Iterate until ``real_steps`` more real env steps are done (whole rollouts)."""
+        stop = self.real_steps + real_steps
+        while self.real_steps < stop:
+            self.iterate()
+            if on_iteration is not None:
+                on_iteration(self)
+
+    # ------------------------------------------------------------------ internals
+    def _set_rule_learning(self, on: bool) -> None:
+        if hasattr(self.rule_model, "learning"):
+            self.rule_model.learning = on
+
+    def _on_real_transitions(self, step: BatchStepLike) -> None:
+        """Every real batch step: learn rules, check for novelty, remember imagination starts."""
+        learn = self._in_process and self.phase is not Phase.DEPLOY
+        for i in range(len(step.actions)):
+            outcome = Outcome(bool(step.terminated[i]), bool(step.goal_reached[i]))
+            s, a, s2 = step.prior_states[i], int(step.actions[i]), step.next_states[i]
+            start = StartState(s, step.prior_layouts[i], int(step.step_index[i]))
+            if self.detector is not None:
+                event = self.detector.observe(s, a, s2, outcome)
+                if event is not None:
+                    self.notify_novelty(event)
+                    self.pool.add_focus(start)
+                    learn = self._in_process
+            if self.phase is Phase.ADAPT:
+                self.pool.add(start)
+            if learn:
+                result = self.rule_model.update(s, a, s2, outcome)
+                if self.phase is Phase.ADAPT and result.case is not UpdateCase.NO_CHANGE:
+                    self.pool.add_focus(start)
+
+    def _rollout_target(self) -> tuple[Any, RolloutBuffer]:
+        """Real copies only, or (adapting with imagination) the real + imagined mix."""
+        imagine = self.phase is Phase.ADAPT and self.adaptation.mode is Mode.WORLDCLONER and len(self.pool) > 0
+        if not imagine:
+            return self.real, self._real_buffer
+        if self.mixed is None:
+            self._build_mixed()
+        return self.mixed, self._mixed_buffer
+
+    def _build_mixed(self) -> None:
+        n_imag = imagined_copies(self.real.num_envs, self.adaptation.eta)
+        seeds = self._rng.integers(2**31, size=n_imag)
+        envs = [ImaginedEnv(self.rule_model, self.pool.sample, self.adaptation.no_rule, seed=int(s)) for s in seeds]
+        imagined = DummyVecEnv([lambda e=e: e for e in envs])
+        self.mixed = MixedVecEnv(self.real, imagined)
+        self._mixed_buffer = RolloutBuffer(self.ppo_config.n_steps, self.real.observation_space, self.real.action_space,
+                                           device=self.ppo.device, gamma=self.ppo.gamma, gae_lambda=self.ppo.gae_lambda,
+                                           n_envs=self.mixed.num_envs)
+        self.ppo._last_obs = self.mixed.start(self.ppo._last_obs)
+        self.ppo._last_episode_starts = np.concatenate([self.ppo._last_episode_starts, np.ones(n_imag, dtype=bool)])
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, directory: str | Path, meta: dict[str, Any] | None = None) -> Path:
+        """Policy (SB3 zip), rule set (JSON) and metadata into ``directory``."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.ppo.save(directory / POLICY_FILE)
+        self.rule_model.save(directory / RULES_FILE)
+        info = {"phase": self.phase.value, "real_steps": self.real_steps, "seed": self.seed,
+                "ppo_config": self.ppo_config.to_json(), **(meta or {})}
+        (directory / META_FILE).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, batch_env: BatchEnvLike, adaptation: AdaptationConfig | None = None,
+             seed: int = 0) -> "WorldClonerAgent":
+        """An agent from a checkpoint, on ``batch_env``, in the pretrain phase (call deploy())."""
+        directory = Path(directory)
+        for name in (POLICY_FILE, RULES_FILE, META_FILE):
+            if not (directory / name).is_file():
+                raise FileNotFoundError(f"checkpoint {directory} lacks {name}; expected {POLICY_FILE}, {RULES_FILE}, {META_FILE}")
+        meta = json.loads((directory / META_FILE).read_text())
+        config = PPOConfig(**{**meta["ppo_config"], "num_envs": batch_env.num_envs})
+        return cls(batch_env, RuleModel.load(directory / RULES_FILE), config, adaptation, seed, policy_path=directory / POLICY_FILE)

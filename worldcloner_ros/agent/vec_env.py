@@ -1,0 +1,175 @@
+"""SB3 ``VecEnv`` seams: real env copies from any batch env, and the real + imagined mix.
+
+:class:`BatchVecEnv` adapts anything shaped like ``envs.NovGridBatch`` (``num_envs``,
+``schema``, ``layouts``, ``states``, ``reset()``, ``step(actions) -> BatchStep``) -- the
+in-process fast env or policy_node's ROS-backed one -- and is the only place real env steps
+are counted. Every real batch step is handed to its listeners (rule learning, novelty
+detection, imagination start states) and finished episodes go to an :class:`EpisodeLog`.
+
+:class:`MixedVecEnv` puts real copies and imagined copies side by side in one VecEnv, so one
+SB3 rollout buffer holds both at mixing ratio ``eta = n_real / (n_real + n_imagined)``;
+real and imagined steps are counted separately.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+from minigrid.core.constants import OBJECT_TO_IDX
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from worldcloner_ros.agent.policy import action_space, observation_space
+from worldcloner_ros.metrics import EpisodeLog
+
+LAVA = OBJECT_TO_IDX["lava"]
+
+
+class BatchStepLike(Protocol):
+    """The fields of ``envs.BatchStep`` the agent reads (see docs/interfaces.md)."""
+
+    prior_states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    terminated: np.ndarray
+    goal_reached: np.ndarray
+    truncated: np.ndarray
+    rewards: np.ndarray
+    obs: np.ndarray
+    terminal_obs: np.ndarray
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    step_index: np.ndarray
+    prior_layouts: Sequence[Any]
+
+
+class BatchEnvLike(Protocol):
+    """N real env copies stepped in lockstep: ``envs.NovGridBatch`` or policy_node's ROS proxy."""
+
+    num_envs: int
+    schema: Any
+    layouts: Sequence[Any]
+    states: np.ndarray
+
+    def reset(self, seed: int | None = None) -> np.ndarray: ...
+
+    def step(self, actions: np.ndarray) -> BatchStepLike: ...
+
+
+TransitionListener = Callable[[BatchStepLike], None]
+
+
+class _FixedVecEnv(VecEnv):
+    """VecEnv plumbing shared by the adapters: no per-copy attributes, no wrappers."""
+
+    render_mode = None
+
+    def close(self) -> None:
+        """Nothing to release: the batch env's owner closes it."""
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise AttributeError(f"{type(self).__name__} has no per-copy attribute {attr_name!r} to set")
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any) -> list[Any]:
+        raise AttributeError(f"{type(self).__name__} has no per-copy method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(self._get_indices(indices))
+
+
+class BatchVecEnv(_FixedVecEnv):
+    """Real env copies from a batch env: counts real steps, feeds listeners, logs episodes."""
+
+    def __init__(self, batch: BatchEnvLike) -> None:
+        self.batch = batch
+        self.real_steps = 0
+        self.episodes = EpisodeLog()
+        self.listeners: list[TransitionListener] = []
+        self._touched_lava = np.zeros(batch.num_envs, dtype=bool)
+        self._actions = np.zeros(batch.num_envs, dtype=np.int64)
+        super().__init__(batch.num_envs, observation_space(), action_space())
+
+    def reset(self) -> VecEnvObs:
+        self._touched_lava[:] = False
+        return self.batch.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        step = self.batch.step(self._actions)
+        self.real_steps += self.num_envs
+        for listener in self.listeners:
+            listener(step)
+        dones = np.asarray(step.terminated) | np.asarray(step.truncated)
+        self._log_episodes(step, dones)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for i in np.flatnonzero(dones):
+            infos[i] = {
+                "terminal_observation": step.terminal_obs[i],
+                "TimeLimit.truncated": bool(step.truncated[i] and not step.terminated[i]),
+            }
+        return step.obs, np.asarray(step.rewards, dtype=np.float32), dones, infos
+
+    def _log_episodes(self, step: BatchStepLike, dones: np.ndarray) -> None:
+        """Log finished episodes; "shortcut" = the episode stood on lava at least once."""
+        x, y = self.batch.schema.index("agent_x"), self.batch.schema.index("agent_y")
+        for i, layout in enumerate(step.prior_layouts):
+            self._touched_lava[i] |= layout.static[step.next_states[i, x], step.next_states[i, y], 0] == LAVA
+        for i in np.flatnonzero(dones):
+            self.episodes.add(self.real_steps, float(step.episode_returns[i]), int(step.episode_lengths[i]), bool(self._touched_lava[i]))
+            self._touched_lava[i] = False
+
+
+class MixedVecEnv(_FixedVecEnv):
+    """Real copies first, imagined copies after, in one VecEnv (one rollout buffer).
+
+    ``eta`` (the fraction of real transitions) is ``n_real / num_envs`` exactly, since every
+    copy contributes one transition per rollout step.
+    """
+
+    def __init__(self, real: BatchVecEnv, imagined: VecEnv) -> None:
+        if imagined.observation_space != real.observation_space or imagined.action_space != real.action_space:
+            raise ValueError("imagined and real env copies must share observation and action spaces")
+        self.real, self.imagined = real, imagined
+        self.imagined_steps = 0
+        self._n_real = real.num_envs
+        super().__init__(real.num_envs + imagined.num_envs, real.observation_space, real.action_space)
+
+    @property
+    def eta(self) -> float:
+        return self._n_real / self.num_envs
+
+    @property
+    def real_steps(self) -> int:
+        return self.real.real_steps
+
+    def reset(self) -> VecEnvObs:
+        return np.concatenate([self.real.reset(), self.imagined.reset()])
+
+    def start(self, real_obs: np.ndarray) -> np.ndarray:
+        """Joint first observation when the real copies are mid-episode (only imagination resets)."""
+        return np.concatenate([real_obs, self.imagined.reset()])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions)
+        self.real.step_async(actions[: self._n_real])
+        self.imagined.step_async(actions[self._n_real:])
+
+    def step_wait(self) -> VecEnvStepReturn:
+        r_obs, r_rew, r_done, r_info = self.real.step_wait()
+        i_obs, i_rew, i_done, i_info = self.imagined.step_wait()
+        self.imagined_steps += self.imagined.num_envs
+        return (np.concatenate([r_obs, i_obs]), np.concatenate([r_rew, i_rew]).astype(np.float32),
+                np.concatenate([r_done, i_done]), list(r_info) + list(i_info))
+
+
+def imagined_copies(n_real: int, eta: float) -> int:
+    """Imagined copies for ``n_real`` real ones at real fraction ``eta`` (t(1-eta)/eta, rounded)."""
+    if not 0.0 < eta <= 1.0:
+        raise ValueError(f"mixing ratio eta (fraction of real transitions) must be in (0, 1], got {eta}")
+    return int(round(n_real * (1.0 - eta) / eta))
