@@ -28,6 +28,7 @@ from worldcloner_ros.envs.novgrid import (
     NoveltySchedule,
     register_envs,
 )
+from worldcloner_ros.envs.renderer import ViewRenderer, render_observation
 from worldcloner_ros.envs.symbolic import derive_features, extract_layout, extract_state, minigrid_reward
 
 register_envs()
@@ -50,6 +51,7 @@ __all__ = [
     "ObjectSlot",
     "Outcome",
     "StateIndex",
+    "ViewRenderer",
     "derive_features",
     "doorkey_schema",
     "extract_layout",
@@ -57,5 +59,6 @@ __all__ = [
     "minigrid_reward",
     "navigation_schema",
     "register_envs",
+    "render_observation",
     "stack_states",
 ]

@@ -295,6 +295,9 @@ class Layout:
     max_steps: int
     agent_view_size: int = 7
     see_through_walls: bool = False
+    #: Memo for consumers' per-layout precomputation (the renderer's view cache); never
+    #: compared, printed or serialised.
+    memo: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def width(self) -> int:
