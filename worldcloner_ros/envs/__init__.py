@@ -16,6 +16,7 @@ from worldcloner_ros.envs.features import (
     navigation_schema,
     stack_states,
 )
+from worldcloner_ros.envs.fast import BatchStep, FastCopy, NovGridBatch
 from worldcloner_ros.envs.novgrid import (
     ENV_IDS,
     DoorKeyChangeEnv,
@@ -34,6 +35,9 @@ from worldcloner_ros.envs.symbolic import derive_features, extract_layout, extra
 register_envs()
 
 __all__ = [
+    "BatchStep",
+    "FastCopy",
+    "NovGridBatch",
     "ENV_IDS",
     "STATE_DTYPE",
     "DoorKeyChangeEnv",

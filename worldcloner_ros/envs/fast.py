@@ -1,0 +1,331 @@
+"""The fast real env: MiniGrid's dynamics on symbolic states, N copies in lockstep.
+
+Each episode's layout comes from the copy's own MiniGrid env (its ``reset`` and RNG), so the
+layouts, and with them whole trajectories, equal the MiniGrid reference for the same seeds
+and actions. Within an episode a copy steps its symbolic state (a list of Python ints in
+schema order) with the rules of ``MiniGridEnv.step`` and renders observations with
+:class:`~worldcloner_ros.envs.renderer.ViewRenderer`; MiniGrid's object grid is not touched.
+
+Novelty is one switch for all copies (it is a property of the world): injected on demand,
+after ``novelty_step`` total steps summed over copies, or after ``novelty_episode`` finished
+episodes summed over copies. The schedule is checked after each batch step, so every copy
+changes dynamics at the same step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from minigrid.core.actions import Actions
+from minigrid.core.constants import COLOR_TO_IDX
+
+from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Layout
+from worldcloner_ros.envs.novgrid import ENV_IDS, Dynamics, NovGridEnv, NoveltySchedule
+from worldcloner_ros.envs.renderer import ViewRenderer
+from worldcloner_ros.envs.symbolic import (
+    CARRY_NOTHING,
+    DIR_DX,
+    DIR_DY,
+    DOOR,
+    DOOR_CLOSED,
+    DOOR_LOCKED,
+    DOOR_OPEN,
+    EMPTY,
+    GOAL,
+    KEY,
+    LAVA,
+    extract_layout,
+    extract_state,
+    front_codes,
+    minigrid_reward,
+)
+
+LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, DONE = (int(a) for a in Actions)
+NUM_ACTIONS = len(Actions)
+NUM_DIRECTIONS = 4
+#: Cell types the agent may always walk onto (an open door is checked separately).
+_WALKABLE = frozenset((EMPTY, GOAL, LAVA))
+#: No slot in this cell.
+_NO_SLOT = -1
+
+
+class FastCopy:
+    """One env copy: a MiniGrid env for layouts, symbolic dynamics for steps.
+
+    ``state`` is the current symbolic state as a list of ints in schema order; ``cells``
+    holds each world cell's object type (static cells with keys and doors placed) so a step
+    reads its front cell with one list lookup.
+    """
+
+    def __init__(self, env: NovGridEnv) -> None:
+        self.env = env
+        self.schema: FeatureSchema = env.feature_schema
+        index = self.schema.state_index
+        self._agent = (index.agent_x, index.agent_y, index.agent_dir)
+        self._carrying = index.carrying
+        self._keys = tuple((k.x, k.y, k.carry_code, COLOR_TO_IDX[k.slot.color] + 1) for k in index.keys)
+        self._key_by_code = {k.carry_code: n for n, k in enumerate(index.keys)}
+        self._key_colors = {k.carry_code: k.slot.color for k in index.keys}
+        self._doors = tuple((d.x, d.y, d.state, COLOR_TO_IDX[d.slot.color] + 1) for d in index.doors)
+        self._front = (index.front_type, index.front_color, index.front_state) if index.front_type is not None else None
+        self.state: list[int] = []
+        self.step_count = 0
+        self.episode_index = -1
+        self.episode_return = 0.0
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode with the MiniGrid env's own layout generator."""
+        self.env.reset(seed=seed)
+        self.layout: Layout = extract_layout(self.env)
+        self.renderer = ViewRenderer.of(self.layout)
+        self.step_count = 0
+        self.episode_index += 1
+        self.episode_return = 0.0
+        self._height = self.layout.height
+        self._max_steps = self.layout.max_steps
+        cells = self.layout.static.reshape(-1, 3).tolist()  # index x * height + y
+        self._static_cells = [c[0] for c in cells]
+        self._static_front = [front_codes(tuple(c)) for c in cells]
+        self.load_state(extract_state(self.env).tolist())
+
+    def load_state(self, state: list[int]) -> None:
+        """Put the copy in ``state`` (base features; same layout, same step count).
+
+        Rebuilds the cell index from the layout and the state's keys and doors. Planners
+        (BFS in the tests) use it to expand states without a MiniGrid env.
+        """
+        s = self.state = list(state)
+        self.cells = list(self._static_cells)
+        self.key_at = [_NO_SLOT] * len(self.cells)
+        self.door_at = [_NO_SLOT] * len(self.cells)
+        carried = s[self._carrying] if self._carrying is not None else CARRY_NOTHING
+        for n, (kx, ky, code, _) in enumerate(self._keys):
+            if code != carried:
+                c = s[kx] * self._height + s[ky]
+                self.cells[c], self.key_at[c] = KEY, n
+        for n, (dx, dy, _, _) in enumerate(self._doors):
+            c = s[dx] * self._height + s[dy]
+            self.cells[c], self.door_at[c] = DOOR, n
+        if self._front is not None:
+            self._update_front()
+
+    def step(self, action: int, dynamics: Dynamics) -> tuple[float, bool, bool]:
+        """Apply ``action`` as ``MiniGridEnv.step`` would; returns (reward, terminated, truncated)."""
+        s = self.state
+        ix, iy, idir = self._agent
+        self.step_count += 1
+        x, y, d = s[ix], s[iy], s[idir]
+        fx, fy = x + DIR_DX[d], y + DIR_DY[d]
+        c = fx * self._height + fy
+        kind = self.cells[c]
+        reward, terminated = 0.0, False
+        if action == LEFT:
+            s[idir] = (d - 1) % NUM_DIRECTIONS
+        elif action == RIGHT:
+            s[idir] = (d + 1) % NUM_DIRECTIONS
+        elif action == FORWARD:
+            if kind in _WALKABLE or (kind == DOOR and s[self._doors[self.door_at[c]][2]] == DOOR_OPEN):
+                s[ix], s[iy] = fx, fy
+                if self._carrying is not None and s[self._carrying] != CARRY_NOTHING:
+                    kx, ky = self._keys[self._key_by_code[s[self._carrying]]][:2]
+                    s[kx], s[ky] = fx, fy
+            if kind == GOAL:
+                terminated, reward = True, minigrid_reward(self.step_count, self._max_steps)
+            elif kind == LAVA and dynamics.lava_deadly:
+                terminated = True
+        elif action == PICKUP:
+            if kind == KEY and s[self._carrying] == CARRY_NOTHING:
+                kx, ky, code, _ = self._keys[self.key_at[c]]
+                s[self._carrying], s[kx], s[ky] = code, x, y
+                self.cells[c], self.key_at[c] = EMPTY, _NO_SLOT
+        elif action == DROP:
+            if kind == EMPTY and self._carrying is not None and s[self._carrying] != CARRY_NOTHING:
+                n = self._key_by_code[s[self._carrying]]
+                kx, ky = self._keys[n][:2]
+                s[self._carrying], s[kx], s[ky] = CARRY_NOTHING, fx, fy
+                self.cells[c], self.key_at[c] = KEY, n
+        elif action == TOGGLE:
+            if kind == DOOR:
+                door_state = self._doors[self.door_at[c]][2]
+                if s[door_state] == DOOR_LOCKED:
+                    if self._key_colors.get(s[self._carrying]) == dynamics.door_key_color:
+                        s[door_state] = DOOR_OPEN
+                else:
+                    s[door_state] = DOOR_CLOSED if s[door_state] == DOOR_OPEN else DOOR_OPEN
+        elif action != DONE:
+            raise ValueError(f"action {action} out of range 0..{NUM_ACTIONS - 1}")
+        if self._front is not None:
+            self._update_front()
+        self.episode_return += reward
+        return reward, terminated, self.step_count >= self._max_steps
+
+    def _update_front(self) -> None:
+        s = self.state
+        ix, iy, idir = self._agent
+        d = s[idir]
+        c = (s[ix] + DIR_DX[d]) * self._height + s[iy] + DIR_DY[d]
+        kind = self.cells[c]
+        if kind == DOOR:
+            _, _, door_state, color = self._doors[self.door_at[c]]
+            codes = (DOOR, color, s[door_state] + 1)
+        elif kind == KEY:
+            codes = (KEY, self._keys[self.key_at[c]][3], 0)
+        else:
+            codes = self._static_front[c]
+        ft, fc, fs = self._front
+        s[ft], s[fc], s[fs] = codes
+
+    def render(self, out: np.ndarray) -> None:
+        """Write the current egocentric view into ``out`` (V, V, 3)."""
+        self.renderer.render_list(self.state, out)
+
+
+@dataclass
+class BatchStep:
+    """One lockstep transition of every copy (shapes: N copies, F features, V view size).
+
+    ``next_states``/``terminal_obs`` are where the action led (before auto-reset); ``obs``
+    is what the policy sees next (a new episode's first view where one ended).
+    ``episode_index`` is the copy's 0-based episode number of this transition and
+    ``step_index`` its 1-based step within that episode; ``episode_returns`` and
+    ``episode_lengths`` are valid where ``terminated | truncated``. ``novelty_injected`` is
+    whether this step ran under post-novelty dynamics.
+    """
+
+    prior_states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    terminated: np.ndarray
+    goal_reached: np.ndarray
+    truncated: np.ndarray
+    rewards: np.ndarray
+    obs: np.ndarray
+    terminal_obs: np.ndarray
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    episode_index: np.ndarray
+    step_index: np.ndarray
+    novelty_injected: bool
+    prior_layouts: list[Layout]
+
+    @property
+    def done(self) -> np.ndarray:
+        """(N,) bool: the episode ended (terminated or truncated)."""
+        return self.terminated | self.truncated
+
+
+class NovGridBatch:
+    """N copies of a NovGrid env in lockstep with one global novelty switch and auto-reset."""
+
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int,
+        seed: int | None = None,
+        novelty_episode: int | None = None,
+        novelty_step: int | None = None,
+    ) -> None:
+        if env_id not in ENV_IDS:
+            raise ValueError(f"unknown env id {env_id!r}; expected one of {sorted(ENV_IDS)}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.env_id = env_id
+        self.num_envs = num_envs
+        self.schedule = NoveltySchedule(novelty_episode, novelty_step)
+        self._copies = [FastCopy(ENV_IDS[env_id]()) for _ in range(num_envs)]
+        self._env_class = ENV_IDS[env_id]
+        self.schema: FeatureSchema = self._copies[0].schema
+        self._seed = seed
+        self.novelty_injected = False
+        self.total_steps = 0
+        self.total_episodes = 0
+        view = self._copies[0].env.agent_view_size
+        self._obs_shape = (num_envs, view, view, 3)
+        self.states = np.zeros((num_envs, len(self.schema)), dtype=STATE_DTYPE)
+        self._started = False
+        self._inject_if_due()
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """The dynamics every copy follows now."""
+        return self._env_class.POST_NOVELTY if self.novelty_injected else self._env_class.PRE_NOVELTY
+
+    @property
+    def layouts(self) -> list[Layout]:
+        return [c.layout for c in self._copies]
+
+    def inject_novelty(self) -> None:
+        """Switch every copy to the post-novelty dynamics from the next step on (idempotent)."""
+        self.novelty_injected = True
+
+    def _inject_if_due(self) -> None:
+        if not self.novelty_injected and self.schedule.due(self.total_steps, self.total_episodes):
+            self.inject_novelty()
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start a new episode in every copy; copy i is seeded ``seed + i``. Returns obs (N, V, V, 3).
+
+        Without ``seed`` the constructor's seed is used on the first reset, and the copies'
+        RNGs simply continue afterwards.
+        """
+        if seed is None and not self._started:
+            seed = self._seed
+        self._started = True
+        obs = np.empty(self._obs_shape, dtype=np.uint8)
+        for i, copy in enumerate(self._copies):
+            copy.reset(None if seed is None else seed + i)
+            self.states[i] = copy.state
+            copy.render(obs[i])
+        return obs
+
+    def step(self, actions: np.ndarray) -> BatchStep:
+        """Step every copy with its action, auto-resetting copies whose episode ended."""
+        if not self._started:
+            raise RuntimeError("NovGridBatch.step() called before reset()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"actions must be an int array of shape ({self.num_envs},), got {actions.dtype} {actions.shape}")
+        bad = np.flatnonzero((actions < 0) | (actions >= NUM_ACTIONS))
+        if bad.size:
+            raise ValueError(f"action {actions[bad[0]]} out of range 0..{NUM_ACTIONS - 1} for env copy {bad[0]}")
+        n = self.num_envs
+        dynamics = self.dynamics
+        prior_states = self.states.copy()
+        prior_layouts = self.layouts
+        next_states = np.empty_like(prior_states)
+        terminal_obs = np.empty(self._obs_shape, dtype=np.uint8)
+        rewards = np.zeros(n, dtype=np.float32)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        episode_returns = np.zeros(n, dtype=np.float32)
+        episode_lengths = np.zeros(n, dtype=np.int64)
+        episode_index = np.empty(n, dtype=np.int64)
+        step_index = np.empty(n, dtype=np.int64)
+        ended = []
+        for i, (copy, action) in enumerate(zip(self._copies, actions.tolist())):
+            reward, term, trunc = copy.step(action, dynamics)
+            next_states[i] = copy.state
+            copy.render(terminal_obs[i])
+            rewards[i], episode_index[i], step_index[i] = reward, copy.episode_index, copy.step_count
+            if term or trunc:
+                terminated[i], truncated[i] = term, trunc
+                episode_returns[i], episode_lengths[i] = copy.episode_return, copy.step_count
+                ended.append(i)
+        obs = terminal_obs.copy()
+        self.states = next_states.copy()
+        for i in ended:
+            copy = self._copies[i]
+            copy.reset()
+            self.states[i] = copy.state
+            copy.render(obs[i])
+        self.total_steps += n
+        self.total_episodes += len(ended)
+        novelty_this_step = self.novelty_injected
+        self._inject_if_due()
+        goal_reached = terminated & (rewards > 0)  # MiniGrid pays >= 0.1 at the goal and 0 elsewhere
+        return BatchStep(
+            prior_states, actions.astype(np.int64), next_states, terminated, goal_reached, truncated,
+            rewards, obs, terminal_obs, episode_returns, episode_lengths, episode_index, step_index,
+            novelty_this_step, prior_layouts,
+        )
