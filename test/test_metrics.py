@@ -88,6 +88,13 @@ def test_never_reaching_threshold_is_none():
     assert m.update_efficiency(m.UpdateTimeline([0], [0]), NOVELTY, None) is None
 
 
+def test_zero_asymptote_is_not_adapted():
+    # An agent that never reaches the goal again would otherwise "reach" a zero threshold at once.
+    _, p = curve([0.99] * 5, [0.0] * 40).split(NOVELTY)
+    assert m.adaptive_efficiency(p, NOVELTY) is None
+    assert m.gap_normalised_efficiency(0.99, p, NOVELTY) is None
+
+
 def test_update_efficiency_is_ae_over_eta_for_constant_mix():
     eta = 0.6
     tl = m.UpdateTimeline()

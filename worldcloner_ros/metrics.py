@@ -127,8 +127,14 @@ def _first_crossing(post: EpisodeLog, threshold: float, novelty_step: int, windo
 
 def adaptive_efficiency(post: EpisodeLog, novelty_step: int, asymptote: float | None = None,
                         fraction: float = EFFICIENCY_FRACTION, window: int = MOVING_AVERAGE_EPISODES) -> int | None:
-    """Paper's adaptive efficiency: steps until the MA reaches ``fraction`` x asymptote."""
+    """Paper's adaptive efficiency: steps until the MA reaches ``fraction`` x asymptote.
+
+    None when the asymptote is not positive: a run that ends at zero return has not adapted,
+    and a zero threshold would be "reached" at once.
+    """
     asymptote = asymptotic_performance(post) if asymptote is None else asymptote
+    if asymptote <= 0.0:
+        return None
     return _first_crossing(post, fraction * asymptote, novelty_step, window)
 
 
@@ -145,6 +151,8 @@ def gap_normalised_efficiency(pre_performance: float, post: EpisodeLog, novelty_
                               window: int = MOVING_AVERAGE_EPISODES) -> int | None:
     """Adaptive efficiency against the gap-normalised threshold (LavaProof: the old path already scores 0.95x)."""
     asymptote = asymptotic_performance(post) if asymptote is None else asymptote
+    if asymptote <= 0.0:
+        return None
     threshold = gap_normalised_threshold(pre_performance, post, asymptote, fraction, window)
     return _first_crossing(post, threshold, novelty_step, window)
 

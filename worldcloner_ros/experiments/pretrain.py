@@ -1,0 +1,80 @@
+"""Pretrain a converged pre-novelty agent (policy + rule set) for one novelty env.
+
+Algorithm 2's first phase: PPO learns on the real env copies while the rule model learns
+from the same transitions, until the mean return of the last ``window`` episodes reaches the
+env's target (or the step budget runs out). The checkpoint goes to
+``worldcloner_ros/checkpoints/<novelty>/`` by default so demos and experiments start from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from worldcloner_ros.agent import PPOConfig, WorldClonerAgent
+from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.experiments.settings import NOVELTIES, PRETRAIN_TARGETS, PRETRAIN_WINDOW, env_id, provenance, shipped_checkpoint
+
+DEFAULT_MAX_STEPS = 3_000_000
+
+
+def recent_return(agent: WorldClonerAgent, window: int) -> float:
+    """Mean return of the last ``window`` finished episodes (0 before the first one)."""
+    returns = agent.episodes.returns[-window:]
+    return float(np.mean(returns)) if returns else 0.0
+
+
+def pretrain(novelty: str, out_dir: Path, seed: int = 0, max_steps: int = DEFAULT_MAX_STEPS,
+             target: float | None = None, window: int = PRETRAIN_WINDOW, config: PPOConfig | None = None,
+             progress: bool = True) -> dict[str, Any]:
+    """Train until converged; save the checkpoint; return a summary (also in its meta.json)."""
+    target = PRETRAIN_TARGETS[novelty] if target is None else target
+    config = config or PPOConfig()
+    batch = NovGridBatch(env_id(novelty), config.num_envs, seed=seed)
+    agent = WorldClonerAgent(batch, ppo_config=config, seed=seed)
+    start = time.perf_counter()
+    bar = tqdm(total=max_steps, unit="step", unit_scale=True, desc=f"pretrain {novelty}", disable=not progress)
+
+    def report(a: WorldClonerAgent) -> None:
+        bar.update(a.ppo_config.num_envs * a.ppo_config.n_steps)
+        bar.set_postfix(ret=f"{recent_return(a, window):.3f}", rules=len(a.rule_model))
+
+    while agent.real_steps < max_steps and not (len(agent.episodes) >= window and recent_return(agent, window) >= target):
+        agent.iterate()
+        report(agent)
+    bar.close()
+    seconds = time.perf_counter() - start
+    summary = {
+        "novelty": novelty, "env_id": env_id(novelty), "seed": seed, "real_steps": agent.real_steps,
+        "episodes": len(agent.episodes), "final_return": recent_return(agent, window), "window": window,
+        "target": target, "converged": recent_return(agent, window) >= target, "rules": len(agent.rule_model),
+        "seconds": round(seconds, 1), "steps_per_second": round(agent.real_steps / seconds, 1), **provenance(),
+    }
+    agent.save(out_dir, meta={"pretrain": summary})
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="scripts/pretrain", description="Pretrain a converged pre-novelty policy + rule set (Algorithm 2, phase 1) and save the checkpoint.")
+    parser.add_argument("novelty", nargs="+", choices=sorted(NOVELTIES), help="novelty env(s) to pretrain, by paper name")
+    parser.add_argument("--seed", type=int, default=0, help="seed of env copies and policy (default 0)")
+    parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS, help="real env step budget per env (default %(default)s)")
+    parser.add_argument("--target", type=float, default=None, help="stop when the recent mean return reaches this (default: per env, see experiments/settings.py)")
+    parser.add_argument("--window", type=int, default=PRETRAIN_WINDOW, help="episodes in the convergence mean (default %(default)s)")
+    parser.add_argument("--out", type=Path, default=None, help="checkpoint directory (default: the shipped worldcloner_ros/checkpoints/<novelty>); with several envs, <out>/<novelty>")
+    args = parser.parse_args(argv)
+    for novelty in args.novelty:
+        out = shipped_checkpoint(novelty) if args.out is None else (args.out / novelty if len(args.novelty) > 1 else args.out)
+        summary = pretrain(novelty, out, args.seed, args.max_steps, args.target, args.window)
+        print(f"[pretrain] {novelty}: {summary['real_steps']} real steps, return {summary['final_return']:.3f} "
+              f"(target {summary['target']}, converged={summary['converged']}), {summary['rules']} rules, "
+              f"{summary['steps_per_second']} steps/s -> {out}")
+
+
+if __name__ == "__main__":
+    main()

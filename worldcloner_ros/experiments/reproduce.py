@@ -1,0 +1,82 @@
+"""Command-line fronts: ``scripts/reproduce_table1`` (run + summarise) and ``scripts/plot_table1``.
+
+Results go under ``results/``: ``runs/<novelty>/<setting>/seed<k>.json`` (one per run, the
+resumable unit), ``table1.json``, ``table1.md`` and ``figures/fig3_<novelty>.png``; the
+summary and plots are rebuilt after every finished run, so partial tables are always current.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from worldcloner_ros.experiments.plots import figure
+from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS
+from worldcloner_ros.experiments.table1 import (DEFAULT_POST_STEPS, DEFAULT_PRE_STEPS, RunSpec, load_runs, markdown,
+                                                random_policy_return, run_all, summarise)
+
+RANDOM_FILE = "random_returns.json"
+
+
+def random_returns(runs_dir: Path, novelties: list[str]) -> dict[str, float]:
+    """Uniform-random post-novelty returns, computed once and cached beside the runs."""
+    path = runs_dir / RANDOM_FILE
+    cached: dict[str, float] = json.loads(path.read_text()) if path.is_file() else {}
+    for novelty in novelties:
+        if novelty not in cached:
+            cached[novelty] = random_policy_return(novelty)
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(cached, indent=2, sort_keys=True) + "\n")
+    return cached
+
+
+def write_summary(results: Path) -> dict:
+    """Rebuild table1.json, table1.md and the figures from every stored run."""
+    runs_dir = results / "runs"
+    table = summarise(runs_dir, random_returns(runs_dir, sorted(NOVELTIES)))
+    (results / "table1.json").write_text(json.dumps(table, indent=2) + "\n")
+    (results / "table1.md").write_text(markdown(table))
+    by_novelty: dict[str, dict[str, list]] = {}
+    for (novelty, name), records in load_runs(runs_dir).items():
+        by_novelty.setdefault(novelty, {})[name] = records
+    for novelty, runs in by_novelty.items():
+        figure(novelty, runs, results / "figures" / f"fig3_{novelty}.png")
+    return table
+
+
+def main_reproduce(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="scripts/reproduce_table1", description=(
+        "PPO vs WorldCloner ('paper' and 'best' settings) on the three novelties: deploy the pretrained "
+        "checkpoint, inject the novelty, adapt. Resumable: finished runs (same config) are skipped."))
+    parser.add_argument("--novelty", nargs="+", default=sorted(NOVELTIES), choices=sorted(NOVELTIES), help="novelties to run (default all)")
+    parser.add_argument("--settings", nargs="+", default=["ppo", "paper", "best"], choices=sorted(SETTINGS), help="settings to run (default ppo paper best)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds (default 0 1 2)")
+    parser.add_argument("--pre-steps", type=int, default=DEFAULT_PRE_STEPS, help="real steps deployed before injection (default %(default)s)")
+    parser.add_argument("--post-steps", type=int, default=DEFAULT_POST_STEPS, help="cap on real post-novelty steps per run (default %(default)s)")
+    parser.add_argument("--results", type=Path, default=Path("results"), help="results directory (default results/)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    # Seed-major order: every (novelty, setting) gets seed 0 before any gets seed 1.
+    specs = [RunSpec(n, s, seed, args.pre_steps, args.post_steps) for seed in args.seeds for n in args.novelty for s in args.settings]
+    run_all(specs, args.results / "runs", progress=not args.no_progress, on_run=lambda path: (print(f"[table1] wrote {path}", flush=True), write_summary(args.results)))
+    write_summary(args.results)
+    print((args.results / "table1.md").read_text())
+
+
+def main_plot(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="scripts/plot_table1", description="Rebuild results/table1.json, table1.md and the Figure 3 PNGs from the stored runs.")
+    parser.add_argument("--results", type=Path, default=Path("results"), help="results directory (default results/)")
+    args = parser.parse_args(argv)
+    write_summary(args.results)
+    print((args.results / "table1.md").read_text())
+
+
+COMMANDS = {"run": main_reproduce, "plot": main_plot}
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:
+        raise SystemExit(f"usage: python -m worldcloner_ros.experiments.reproduce {{{'|'.join(COMMANDS)}}} [options]; got {sys.argv[1:2]}")
+    COMMANDS[sys.argv[1]](sys.argv[2:])

@@ -1,0 +1,104 @@
+"""What every experiment shares: the novelty envs by paper name, settings, provenance.
+
+The two adaptation settings reported side by side:
+
+* ``paper``: the replication. eta = 0.6 (60% real / 40% imagined), detector n = 2,
+  "no rule applies" = no change, imagination starts uniformly from recent real
+  post-novelty states, PPO hyperparameters unchanged.
+* ``best``: this project's choices (docs/agent.md explains each): more imagination
+  (eta = 0.25), half of the imagined episodes start where the world model was just
+  corrected (the novelty event and later rule changes), uncovered state-action pairs end
+  the imagined episode (the critic fills in instead of an invented "nothing happens"), and a
+  larger entropy bonus after detection so the frozen, converged policy explores again.
+* ``ppo``: the baseline: no detector, no imagination, learning stays on.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from worldcloner_ros.agent import AdaptationConfig, Mode, NoRuleChoice
+
+#: Paper name -> registered gymnasium id.
+NOVELTIES: dict[str, str] = {
+    "DoorKeyChange": "NovGrid-DoorKeyChange-8x8-v0",
+    "LavaProof": "NovGrid-LavaProof-8x8-v0",
+    "LavaHurts": "NovGrid-LavaHurts-8x8-v0",
+}
+
+#: Pre-novelty convergence targets (mean return over the last PRETRAIN_WINDOW episodes).
+#: Paper pre-novelty performance: 0.972 / 0.972 / 0.992; a stochastic PPO policy sits a
+#: little below the optimum.
+PRETRAIN_TARGETS: dict[str, float] = {"DoorKeyChange": 0.955, "LavaProof": 0.96, "LavaHurts": 0.985}
+PRETRAIN_WINDOW = 500
+
+SETTINGS: dict[str, AdaptationConfig] = {
+    "ppo": AdaptationConfig(mode=Mode.PPO),
+    "paper": AdaptationConfig(eta=0.6, detector_n=2, no_rule=NoRuleChoice.NO_CHANGE),
+    "best": AdaptationConfig(eta=0.25, detector_n=2, no_rule=NoRuleChoice.TRUNCATE, focus_prob=0.5, adapt_ent_coef=0.03),
+}
+
+#: Paper Table 1 (3 seeds): adaptive efficiency (steps), pre, asymptotic, update efficiency.
+PAPER_TABLE1: dict[str, dict[str, dict[str, Any]]] = {
+    "DoorKeyChange": {
+        "PPO": {"adaptive_efficiency": 2.25e6, "pre_novelty": 0.973, "asymptotic": 0.971, "update_efficiency": 2.25e6},
+        "DreamerV2": {"adaptive_efficiency": 5.3e5, "pre_novelty": 0.971, "asymptotic": 0.973, "update_efficiency": 3.82e8},
+        "WorldCloner": {"adaptive_efficiency": 9.8e5, "pre_novelty": 0.972, "asymptotic": 0.970, "update_efficiency": 1.63e6},
+    },
+    "LavaProof": {
+        "PPO": {"adaptive_efficiency": 1.39e5, "pre_novelty": 0.972, "asymptotic": 0.991, "update_efficiency": 1.39e5},
+        "DreamerV2": {"adaptive_efficiency": None, "pre_novelty": 0.965, "asymptotic": None, "update_efficiency": None},
+        "WorldCloner": {"adaptive_efficiency": 8.3e4, "pre_novelty": 0.972, "asymptotic": 0.991, "update_efficiency": 1.38e5},
+    },
+    "LavaHurts": {
+        "PPO": {"adaptive_efficiency": 2.08e6, "pre_novelty": 0.992, "asymptotic": 0.971, "update_efficiency": 2.08e6},
+        "DreamerV2": {"adaptive_efficiency": 1.05e6, "pre_novelty": 0.992, "asymptotic": 0.968, "update_efficiency": 7.56e8},
+        "WorldCloner": {"adaptive_efficiency": 1.07e6, "pre_novelty": 0.992, "asymptotic": 0.972, "update_efficiency": 1.78e6},
+    },
+}
+
+#: Shipped pretrained checkpoints (policy + rule set), one per novelty env.
+CHECKPOINT_ROOT = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+def env_id(novelty: str) -> str:
+    try:
+        return NOVELTIES[novelty]
+    except KeyError:
+        raise ValueError(f"unknown novelty {novelty!r}; expected one of {sorted(NOVELTIES)}") from None
+
+
+def setting(name: str) -> AdaptationConfig:
+    try:
+        return SETTINGS[name]
+    except KeyError:
+        raise ValueError(f"unknown setting {name!r}; expected one of {sorted(SETTINGS)}") from None
+
+
+def shipped_checkpoint(novelty: str) -> Path:
+    env_id(novelty)
+    return CHECKPOINT_ROOT / novelty
+
+
+def provenance() -> dict[str, Any]:
+    """Commit, machine and software versions to record beside every result."""
+    import numpy
+    import stable_baselines3
+    import torch
+
+    root = Path(__file__).resolve().parent.parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, check=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = "unknown", False
+    return {
+        "commit": commit,
+        "dirty": dirty,
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "versions": {"torch": torch.__version__, "stable_baselines3": stable_baselines3.__version__, "numpy": numpy.__version__},
+    }

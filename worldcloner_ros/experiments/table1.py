@@ -1,0 +1,218 @@
+"""Reproduce the paper's Table 1 and Figure 3: PPO vs WorldCloner on the three novelties.
+
+One *run* = (novelty, setting, seed): load the pretrained checkpoint, deploy for
+``pre_steps`` real steps (pre-novelty performance, false detections), inject the novelty,
+then run ``post_steps`` real steps while the agent adapts. Each run writes
+``<runs>/<novelty>/<setting>/seed<k>.json`` (episode log, update timeline, detections,
+counters, throughput, config, commit, machine) and is skipped when that file already holds
+a run with the same config: the table is built over as many sittings as it takes.
+:func:`summarise` turns whatever runs exist into ``table1.json`` + ``table1.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+from worldcloner_ros.agent import WorldClonerAgent
+from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.experiments.settings import PAPER_TABLE1, env_id, provenance, setting, shipped_checkpoint
+from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline, adaptive_efficiency, compute_metrics, update_efficiency
+
+NUM_ENVS = 16
+DEFAULT_PRE_STEPS = 20_480
+DEFAULT_POST_STEPS = 200_000
+RANDOM_EPISODES = 200
+#: Table 1 rows in the paper's order; our settings map onto the paper's method names.
+ROWS: tuple[tuple[str, str], ...] = (("ppo", "PPO"), ("paper", "WorldCloner"), ("best", "WorldCloner"))
+METRIC_KEYS = ("adaptive_efficiency", "adaptive_efficiency_paper_asymptote", "gap_normalised_efficiency", "pre_novelty", "asymptotic", "asymptotic_vs_random",
+               "update_efficiency", "gap_normalised_update_efficiency", "detection_delay", "false_detections",
+               "shortcut_fraction_final", "steps_per_second")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    novelty: str
+    setting: str
+    seed: int
+    pre_steps: int = DEFAULT_PRE_STEPS
+    post_steps: int = DEFAULT_POST_STEPS
+
+    def path(self, runs_dir: Path) -> Path:
+        return runs_dir / self.novelty / self.setting / f"seed{self.seed}.json"
+
+
+def random_policy_return(novelty: str, seed: int = 0, episodes: int = RANDOM_EPISODES) -> float:
+    """Mean post-novelty return of a uniform-random policy (the "relative to random" baseline)."""
+    batch = NovGridBatch(env_id(novelty), NUM_ENVS, seed=seed)
+    batch.reset()
+    batch.inject_novelty()
+    rng = np.random.default_rng(seed)
+    returns: list[float] = []
+    while len(returns) < episodes:
+        step = batch.step(rng.integers(0, 7, size=NUM_ENVS))
+        done = np.flatnonzero(step.terminated | step.truncated)
+        returns.extend(float(step.episode_returns[i]) for i in done)
+    return float(np.mean(returns[:episodes]))
+
+
+def run_one(spec: RunSpec, checkpoint: Path, progress: bool = True) -> dict[str, Any]:
+    """One run of the deploy -> inject -> adapt protocol; returns its JSON record."""
+    batch = NovGridBatch(env_id(spec.novelty), NUM_ENVS, seed=spec.seed)
+    agent = WorldClonerAgent.load(checkpoint, batch, setting(spec.setting), seed=spec.seed)
+    agent.deploy()
+    start = time.perf_counter()
+    bar = tqdm(total=spec.pre_steps + spec.post_steps, unit="step", unit_scale=True, disable=not progress,
+               desc=f"{spec.novelty}/{spec.setting}/seed{spec.seed}")
+    last = [agent.real_steps]
+
+    def report(a: WorldClonerAgent) -> None:
+        bar.update(a.real_steps - last[0])
+        last[0] = a.real_steps
+        bar.set_postfix(phase=a.phase.value, imagined=a.imagined_steps, ret=f"{np.mean(a.episodes.returns[-50:] or [0]):.3f}")
+
+    agent.run(spec.pre_steps, report)
+    novelty_step = agent.real_steps
+    batch.inject_novelty()
+    adapt_start = time.perf_counter()
+    agent.run(spec.post_steps, report)
+    bar.close()
+    post_seconds = time.perf_counter() - adapt_start
+    return {
+        "spec": asdict(spec),
+        "adaptation": agent.adaptation.to_json(),
+        "ppo_config": agent.ppo_config.to_json(),
+        "checkpoint": checkpoint.name,
+        "novelty_step": novelty_step,
+        "real_steps": agent.real_steps,
+        "imagined_steps": agent.imagined_steps,
+        "update_transitions": agent.update_transitions,
+        "realised_eta": agent.mixed.eta if agent.mixed is not None else 1.0,
+        "detection_steps": [s for s, _ in agent.detections],
+        "detections": [_event_json(e, agent) for _, e in agent.detections],
+        "episodes": agent.episodes.to_json(),
+        "timeline": asdict(agent.timeline),
+        "seconds": round(time.perf_counter() - start, 1),
+        "post_novelty_steps_per_second": round((agent.real_steps - novelty_step) / post_seconds, 1),
+        "rules_final": len(agent.rule_model),
+        **provenance(),
+    }
+
+
+def _event_json(event: Any, agent: WorldClonerAgent) -> Any:
+    to_json = getattr(event, "to_json", None)
+    return to_json(agent.real.batch.schema) if callable(to_json) else repr(event)
+
+
+def run_metrics(record: dict[str, Any], random_return: float | None) -> dict[str, Any]:
+    """Metrics of one stored run (None where the run never reached the threshold).
+
+    Besides the paper's AE (against the run's own asymptote, which a capped run may not have
+    reached yet) it reports AE against the paper's WorldCloner asymptote for the novelty.
+    """
+    log, novelty_step = EpisodeLog.from_json(record["episodes"]), record["novelty_step"]
+    timeline = UpdateTimeline(**record["timeline"])
+    row = compute_metrics(log, novelty_step, timeline, record["detection_steps"], random_return)
+    reference = PAPER_TABLE1[record["spec"]["novelty"]]["WorldCloner"]["asymptotic"]
+    ae_ref = adaptive_efficiency(log.split(novelty_step)[1], novelty_step, asymptote=reference)
+    return {**asdict(row), "adaptive_efficiency_paper_asymptote": ae_ref,
+            "update_efficiency_paper_asymptote": update_efficiency(timeline, novelty_step, ae_ref),
+            "steps_per_second": record["post_novelty_steps_per_second"]}
+
+
+def run_all(specs: Iterable[RunSpec], runs_dir: Path, checkpoint_for: Any = shipped_checkpoint,
+            progress: bool = True, on_run: Any = None) -> list[Path]:
+    """Run every spec whose result file is missing or stale; returns the files written."""
+    written = []
+    for spec in specs:
+        path = spec.path(runs_dir)
+        if path.is_file() and json.loads(path.read_text()).get("spec") == asdict(spec):
+            continue
+        record = run_one(spec, Path(checkpoint_for(spec.novelty)), progress)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record) + "\n")
+        os.replace(tmp, path)
+        written.append(path)
+        if on_run is not None:
+            on_run(path)
+    return written
+
+
+def load_runs(runs_dir: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    out: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for path in sorted(runs_dir.glob("*/*/seed*.json")):
+        record = json.loads(path.read_text())
+        out.setdefault((record["spec"]["novelty"], record["spec"]["setting"]), []).append(record)
+    return out
+
+
+def _mean_sd(values: list[Any]) -> dict[str, Any]:
+    finite = [float(v) for v in values if v is not None]
+    return {"mean": float(np.mean(finite)) if finite else None, "sd": float(np.std(finite)) if finite else None,
+            "n": len(finite), "failed": len(values) - len(finite), "values": values}
+
+
+def summarise(runs_dir: Path, random_returns: dict[str, float]) -> dict[str, Any]:
+    """table1.json content: per (novelty, setting) mean/sd over seeds of every metric."""
+    table: dict[str, Any] = {"paper": PAPER_TABLE1, "random_return": random_returns, "rows": {}, **provenance()}
+    for (novelty, name), records in sorted(load_runs(runs_dir).items()):
+        rows = [run_metrics(r, random_returns.get(novelty)) for r in records]
+        table["rows"].setdefault(novelty, {})[name] = {
+            "seeds": [r["spec"]["seed"] for r in records],
+            "post_steps": [r["spec"]["post_steps"] for r in records],
+            "adaptation": records[0]["adaptation"],
+            "realised_eta": records[0]["realised_eta"],
+            **{k: _mean_sd([row[k] for row in rows]) for k in METRIC_KEYS},
+        }
+    return table
+
+
+def _fmt(cell: dict[str, Any] | None, digits: int | None = None) -> str:
+    if cell is None or cell["mean"] is None:
+        return "not reached" if cell else "-"
+    text = f"{cell['mean']:.{digits}f}" if digits is not None else f"{cell['mean']:.2E}"
+    if cell["n"] > 1:
+        text += f" ± {cell['sd']:.{digits}f}" if digits is not None else f" ± {cell['sd']:.1E}"
+    return text + (f" ({cell['failed']} not reached)" if cell["failed"] else "")
+
+
+def _paper(value: float | None, digits: int | None = None) -> str:
+    if value is None:
+        return "failed"
+    return f"{value:.{digits}f}" if digits is not None else f"{value:.2E}"
+
+
+def markdown(table: dict[str, Any]) -> str:
+    """The paper's Table 1 layout, our numbers beside the paper's (ours | paper)."""
+    lines = ["| novelty | method | AE @0.95 (real steps) ours / paper | AE to paper asymptote | gap-normalised AE | pre-novelty ours / paper "
+             "| asymptotic ours / paper | asym. vs random | update efficiency ours / paper | detection delay | false det. "
+             "| shortcut use (final) | seeds | post-novelty steps | steps/s |",
+             "|" + "---|" * 15]
+    for novelty, rows in table["rows"].items():
+        for name, paper_name in ROWS:
+            row = rows.get(name)
+            if row is None:
+                continue
+            paper = table["paper"][novelty][paper_name]
+            lines.append(" | ".join([
+                f"| {novelty}", f"{name} ({paper_name})",
+                f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
+                _fmt(row["adaptive_efficiency_paper_asymptote"]),
+                _fmt(row["gap_normalised_efficiency"]),
+                f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
+                f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
+                _fmt(row["asymptotic_vs_random"], 3),
+                f"{_fmt(row['update_efficiency'])} / {_paper(paper['update_efficiency'])}",
+                _fmt(row["detection_delay"]), _fmt(row["false_detections"], 1),
+                _fmt(row["shortcut_fraction_final"], 2), str(len(row["seeds"])),
+                f"{max(row['post_steps']):.1E}", f"{_fmt(row['steps_per_second'], 0)} |",
+            ]))
+    return "\n".join(lines) + "\n"
