@@ -10,4 +10,7 @@ export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 # 1..100: a private domain per run (pid-derived) unless the caller pinned one.
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ($$ % 100) + 1 ))}"
 export PYTHONPATH="$_wc_root${PYTHONPATH:+:$PYTHONPATH}"
+# colcon's develop hook: the egg-info under build/ lets the installed node executables
+# (lib/worldcloner_ros/*) resolve their console_scripts entry points.
+export PYTHONPATH="$_wc_root/build/worldcloner_ros:$PYTHONPATH"
 unset _wc_root

@@ -254,7 +254,8 @@ _TRANSITION_ARRAYS: tuple[tuple[str, str, tuple[Any, ...]], ...] = (
 @dataclass(frozen=True)
 class TransitionBatch:
     """One lockstep step of N copies as it travels; rows ``done_rows`` also carry
-    ``terminal_obs`` and ``new_layouts`` (static grids of the episodes that start there)."""
+    ``terminal_obs``, and ``new_states`` / ``new_layouts`` (first state and static grid of the
+    episode that starts there)."""
 
     seq: int
     session: str
@@ -271,6 +272,7 @@ class TransitionBatch:
     truncated: np.ndarray
     obs: np.ndarray
     terminal_obs: np.ndarray
+    new_states: np.ndarray
     new_layouts: np.ndarray
     episode_returns: np.ndarray
     episode_lengths: np.ndarray
@@ -292,15 +294,16 @@ class TransitionBatch:
         return np.flatnonzero(self.done)
 
     @classmethod
-    def from_step(cls, step: Any, *, seq: int, session: str, env_id: str, total_steps: int, total_episodes: int, new_layouts: np.ndarray) -> "TransitionBatch":
-        """Wrap a ``BatchStep``; ``new_layouts`` are the static grids of the done rows' new episodes."""
+    def from_step(cls, step: Any, *, seq: int, session: str, env_id: str, total_steps: int, total_episodes: int,
+                  new_states: np.ndarray, new_layouts: np.ndarray) -> "TransitionBatch":
+        """Wrap a ``BatchStep``; ``new_states``/``new_layouts``: the done rows' new episodes."""
         done = np.asarray(step.terminated) | np.asarray(step.truncated)
         typed = {name: np.asarray(getattr(step, name)).astype(dtype, copy=False) for name, dtype, _ in _TRANSITION_ARRAYS}
         return cls(
             seq=seq, session=session, env_id=env_id, novelty_injected=bool(step.novelty_injected),
             total_steps=int(total_steps), total_episodes=int(total_episodes),
             terminal_obs=np.asarray(step.terminal_obs, dtype=np.uint8)[done],
-            new_layouts=np.asarray(new_layouts, dtype=np.uint8), **typed,
+            new_states=np.asarray(new_states, dtype=np.int32), new_layouts=np.asarray(new_layouts, dtype=np.uint8), **typed,
         )
 
     def to_wire(self, codec: Codec) -> str:
@@ -308,7 +311,8 @@ class TransitionBatch:
             "seq": int(self.seq), "session": self.session, "env_id": self.env_id,
             "novelty_injected": bool(self.novelty_injected),
             "total_steps": int(self.total_steps), "total_episodes": int(self.total_episodes),
-            "terminal_obs": encode_array(self.terminal_obs), "new_layouts": encode_array(self.new_layouts),
+            "terminal_obs": encode_array(self.terminal_obs), "new_states": encode_array(self.new_states),
+            "new_layouts": encode_array(self.new_layouts),
         }
         payload.update({name: encode_array(getattr(self, name)) for name, _, _ in _TRANSITION_ARRAYS})
         return codec.encode(self.NAME, payload)
@@ -325,9 +329,10 @@ class TransitionBatch:
         obs_shape = arrays["obs"].shape[1:]
         done_count = int(np.count_nonzero(arrays["terminated"] | arrays["truncated"]))
         terminal_obs = decode_array(payload["terminal_obs"], f"{cls.NAME} field terminal_obs", "uint8", (done_count,) + obs_shape)
+        new_states = decode_array(payload["new_states"], f"{cls.NAME} field new_states", "int32", (done_count, arrays["prior_states"].shape[1]))
         new_layouts = decode_array(payload["new_layouts"], f"{cls.NAME} field new_layouts", "uint8", (done_count, None, None, 3))
-        for name in ("prior_states", "next_states"):
-            expect.check_states(f"{cls.NAME} field {name}", arrays[name])
+        for name, states in (("prior_states", arrays["prior_states"]), ("next_states", arrays["next_states"]), ("new_states", new_states)):
+            expect.check_states(f"{cls.NAME} field {name}", states)
         if np.any((arrays["actions"] < 0) | (arrays["actions"] >= NUM_ACTIONS)):
             raise WireError(RejectKind.CONTENT, f"{cls.NAME} field actions: values must be in 0..{NUM_ACTIONS - 1}")
         if arrays["prior_states"].shape != arrays["next_states"].shape:
@@ -335,7 +340,8 @@ class TransitionBatch:
         return cls(
             seq=int(payload["seq"]), session=payload["session"], env_id=payload["env_id"],
             novelty_injected=bool(payload["novelty_injected"]), total_steps=int(payload["total_steps"]),
-            total_episodes=int(payload["total_episodes"]), terminal_obs=terminal_obs, new_layouts=new_layouts, **arrays,
+            total_episodes=int(payload["total_episodes"]), terminal_obs=terminal_obs, new_states=new_states,
+            new_layouts=new_layouts, **arrays,
         )
 
 

@@ -1,0 +1,122 @@
+"""env_node: N NovGrid env copies stepped in lockstep, one action batch at a time.
+
+Subscribes ``/worldcloner/policy/actions`` (action_batch), publishes
+``/worldcloner/env/transitions`` (transition_batch), ``/worldcloner/episodes``
+(episode_summary), a throttled ``/worldcloner/env/image`` and ``/diagnostics``; services
+``/worldcloner/env/reset`` and ``/worldcloner/env/inject_novelty`` (std_srvs/Trigger, JSON in
+``message``). The env is the core's ``NovGridBatch``; the seq protocol is
+:class:`~worldcloner_ros.nodes.env_server.LockstepEnvServer`.
+"""
+
+from __future__ import annotations
+
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.nodes import names, qos
+from worldcloner_ros.nodes.codec import WireError, default_codec
+from worldcloner_ros.nodes.env_server import LockstepEnvServer
+from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
+from worldcloner_ros.nodes.topdown import render_topdown
+
+#: Parameter value meaning "never" for the scheduled novelty injection.
+NEVER = -1
+#: Which env copy the viewer image shows.
+VIEWED_COPY = 0
+
+PARAMS = (
+    Param("env_id", "NovGrid-LavaHurts-8x8-v0", "gymnasium id of the NovGrid env every copy runs"),
+    Param("num_envs", 16, "number of env copies stepped in lockstep (the action batch size)"),
+    Param("seed", 0, "seed of the first reset; later episodes continue each copy's RNG stream"),
+    Param("novelty_episode", NEVER, "inject the novelty after this many episodes over all copies (-1: never)"),
+    Param("novelty_step", NEVER, "inject the novelty after this many env steps over all copies (-1: never)"),
+    Param("render_rate_hz", 2.0, "top-down image of copy 0 on env/image at most this often (0: off)"),
+    Param("publish_episodes", True, "publish one episode_summary per finished episode on episodes"),
+    DIAGNOSTICS_PERIOD,
+)
+
+
+class EnvNode(Node):
+    """Thin ROS front of :class:`LockstepEnvServer`."""
+
+    def __init__(self) -> None:
+        super().__init__(names.ENV_NODE, namespace=names.NAMESPACE)
+        p = declare_params(self, PARAMS)
+        if p["num_envs"] < 1:
+            raise ValueError(f"parameter num_envs must be >= 1, got {p['num_envs']}")
+        env = NovGridBatch(
+            p["env_id"], p["num_envs"], seed=p["seed"],
+            novelty_episode=None if p["novelty_episode"] == NEVER else p["novelty_episode"],
+            novelty_step=None if p["novelty_step"] == NEVER else p["novelty_step"],
+        )
+        self.server = LockstepEnvServer(env, p["env_id"], default_codec())
+        self.server.reset()
+        self._publish_episodes = p["publish_episodes"]
+        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "lockstep env")
+        self.diagnostics.values.update(env_id=p["env_id"], num_envs=str(p["num_envs"]), session=self.server.session)
+        self._transitions = self.create_publisher(String, names.TRANSITIONS, qos.TRANSITIONS)
+        self._episodes = self.create_publisher(String, names.EPISODES, qos.EPISODES)
+        self._image = self.create_publisher(Image, names.IMAGE, qos.IMAGE)
+        self._actions_topic = self.resolve_topic_name(names.ACTIONS)
+        self.create_subscription(String, names.ACTIONS, self._on_actions, qos.ACTIONS)
+        self.create_service(Trigger, names.RESET, self._on_reset)
+        self.create_service(Trigger, names.INJECT_NOVELTY, self._on_inject)
+        self._dirty_image = True
+        if p["render_rate_hz"] > 0:
+            self.create_timer(1.0 / p["render_rate_hz"], self._publish_image)
+        self.get_logger().info(f"{p['num_envs']} x {p['env_id']} ready (session {self.server.session})")
+
+    def _on_actions(self, msg: String) -> None:
+        self.diagnostics.count("action_batches_received")
+        try:
+            reply = self.server.handle_actions(msg.data)
+        except WireError as error:
+            self.diagnostics.reject(error, self._actions_topic)
+            return
+        self._transitions.publish(String(data=reply.text))
+        if reply.repeated:
+            self.diagnostics.count("transition_batches_republished")
+            return
+        self.diagnostics.count("transition_batches_published")
+        self.diagnostics.count("env_steps", reply.batch.num_envs)
+        self._dirty_image = True
+        if self._publish_episodes:
+            for text in self.server.episode_summaries(reply.batch):
+                self._episodes.publish(String(data=text))
+                self.diagnostics.count("episodes_published")
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.message = self.server.reset()
+        response.success = True
+        self.diagnostics.count("resets")
+        self._dirty_image = True
+        return response
+
+    def _on_inject(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.message = self.server.inject_novelty()
+        response.success = True
+        self.diagnostics.count("novelty_injections")
+        self.get_logger().warning(f"novelty injected on demand: {response.message}")
+        return response
+
+    def _publish_image(self) -> None:
+        if not self._dirty_image:
+            return
+        env = self.server.env
+        rgb = render_topdown(env.states[VIEWED_COPY], env.layouts[VIEWED_COPY])
+        image = Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", is_bigendian=0, step=rgb.shape[1] * 3, data=rgb.tobytes())
+        image.header.stamp = self.get_clock().now().to_msg()
+        image.header.frame_id = f"env_copy_{VIEWED_COPY}"
+        self._image.publish(image)
+        self._dirty_image = False
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(EnvNode, args)
+
+
+if __name__ == "__main__":
+    main()
