@@ -1,0 +1,40 @@
+"""The interval-based symbolic world model (rule model), its novelty detector and JSON form.
+
+Nothing here imports rclpy: the same classes serve the in-process experiments and the nodes.
+"""
+
+from worldcloner_ros.world_model.interval import FeatureSpace, Interval
+from worldcloner_ros.world_model.novelty_detector import NoveltyDetector, NoveltyEvent, NoveltyTrigger
+from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
+from worldcloner_ros.world_model.rule_model import (
+    RULE_SET_SCHEMA,
+    BatchPrediction,
+    FrozenModelError,
+    Prediction,
+    RuleModel,
+    UpdateCase,
+    UpdateResult,
+)
+from worldcloner_ros.world_model.serialization import validate_rule_set
+
+__all__ = [
+    "ACTION_NAMES",
+    "NUM_ACTIONS",
+    "RULE_SET_SCHEMA",
+    "UNCHANGED",
+    "BatchPrediction",
+    "Effect",
+    "FeatureSpace",
+    "FrozenModelError",
+    "Interval",
+    "NoveltyDetector",
+    "NoveltyEvent",
+    "NoveltyTrigger",
+    "Prediction",
+    "PreconditionBox",
+    "Rule",
+    "RuleModel",
+    "UpdateCase",
+    "UpdateResult",
+    "validate_rule_set",
+]

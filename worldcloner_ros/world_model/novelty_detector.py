@@ -1,0 +1,126 @@
+"""Novelty detection: transitions inconsistent with a frozen rule model.
+
+Two triggers (paper, "Novelty Detection"), ``n`` = 2 by default:
+
+1. ``rule_violation``: the same rule is violated ``n`` consecutive times it applies (its
+   preconditions match but the observed next state or outcome is not its effect);
+2. ``state_failure``: the same observed state fails prediction on more than ``n``
+   consecutive visits. A visit is the state with the same action, so that a random or
+   exploring policy's other actions do not reset the count (for a greedy deployed policy the
+   two coincide). A state no rule covers counts as a failed prediction.
+
+The detector only reads the model: it never changes rules. An event carries what was
+violated (rule, state, action, predicted vs observed, the differing features): the novelty's
+characterisation, which the paper stops short of.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
+from worldcloner_ros.world_model.rule import ACTION_NAMES
+from worldcloner_ros.world_model.rule_model import RuleModel
+
+#: Paper setting of the sensitivity hyperparameter n.
+DEFAULT_N = 2
+NOVELTY_EVENT_SCHEMA = "novelty_event/1"
+OUTCOME_FIELDS = ("terminated", "goal_reached")
+
+
+class NoveltyTrigger(str, Enum):
+    RULE_VIOLATION = "rule_violation"
+    STATE_FAILURE = "state_failure"
+
+
+@dataclass(frozen=True)
+class NoveltyEvent:
+    """A detected novelty: the transition that completed a trigger and what differed."""
+
+    trigger: NoveltyTrigger
+    rule_id: int | None
+    state: np.ndarray
+    action: int
+    predicted: np.ndarray | None
+    observed: np.ndarray
+    predicted_outcome: Outcome | None
+    observed_outcome: Outcome
+    differing_features: tuple[str, ...]
+    observation_index: int
+
+    def to_json(self, schema: FeatureSchema) -> dict[str, Any]:
+        """Readable form (feature and value names) for logs and the novelty topic."""
+        return {
+            "schema": NOVELTY_EVENT_SCHEMA,
+            "trigger": self.trigger.value,
+            "rule_id": self.rule_id,
+            "action": ACTION_NAMES[self.action],
+            "state": schema.state_to_json(self.state),
+            "predicted": None if self.predicted is None else schema.state_to_json(self.predicted),
+            "observed": schema.state_to_json(self.observed),
+            "predicted_outcome": None if self.predicted_outcome is None else self.predicted_outcome.to_json(),
+            "observed_outcome": self.observed_outcome.to_json(),
+            "differing_features": list(self.differing_features),
+            "observation_index": self.observation_index,
+        }
+
+
+class NoveltyDetector:
+    """Watches real transitions against a (frozen) :class:`RuleModel`; never updates it."""
+
+    def __init__(self, model: RuleModel, n: int = DEFAULT_N) -> None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"novelty sensitivity n must be an int >= 1, got {n!r}")
+        self.model = model
+        self.n = n
+        self.observations = 0
+        self._rule_streaks: dict[int, int] = {}
+        self._state_streaks: dict[tuple[bytes, int], int] = {}
+        self._base = np.asarray(model.space.base)
+
+    def reset(self) -> None:
+        """Forget all streaks (e.g. after an event was handled)."""
+        self._rule_streaks.clear()
+        self._state_streaks.clear()
+
+    def observe(self, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome) -> NoveltyEvent | None:
+        """Check one real transition; returns an event when a trigger completes (then resets)."""
+        self.observations += 1
+        state = np.asarray(state, dtype=STATE_DTYPE)
+        next_state = np.asarray(next_state, dtype=STATE_DTYPE)
+        outcome = Outcome(bool(outcome.terminated), bool(outcome.goal_reached))
+        prediction = self.model.predict(state, action)
+        failed = prediction is None or not self.model.explains(prediction, next_state, outcome)
+        trigger = None
+        if prediction is not None:
+            if failed:
+                streak = self._rule_streaks[prediction.rule_id] = self._rule_streaks.get(prediction.rule_id, 0) + 1
+                if streak >= self.n:
+                    trigger = NoveltyTrigger.RULE_VIOLATION
+            else:
+                self._rule_streaks.pop(prediction.rule_id, None)
+        visit = (state.tobytes(), int(action))
+        if failed:
+            visits = self._state_streaks[visit] = self._state_streaks.get(visit, 0) + 1
+            if trigger is None and visits > self.n:
+                trigger = NoveltyTrigger.STATE_FAILURE
+        else:
+            self._state_streaks.pop(visit, None)
+        if trigger is None:
+            return None
+        self.reset()
+        return self._event(trigger, state, int(action), next_state, outcome, prediction)
+
+    def _event(self, trigger: NoveltyTrigger, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome, prediction: Any) -> NoveltyEvent:
+        names = self.model.schema.names
+        if prediction is None:
+            predicted, predicted_outcome, rule_id, differing = None, None, None, ()
+        else:
+            predicted, predicted_outcome, rule_id = prediction.next_state, prediction.outcome, prediction.rule_id
+            differing = tuple(names[i] for i in self._base[predicted[self._base] != next_state[self._base]])
+            differing += tuple(f for f in OUTCOME_FIELDS if getattr(predicted_outcome, f) != getattr(outcome, f))
+        return NoveltyEvent(trigger, rule_id, state.copy(), action, predicted, next_state.copy(), predicted_outcome, outcome, differing, self.observations)

@@ -1,0 +1,174 @@
+"""Rules <state precondition, action, effect distribution> and their effects.
+
+An :class:`Effect` is the change ``s' - s`` on the base features plus the :class:`Outcome`:
+per base feature an ordinal delta, or for a categorical feature the new value (``UNCHANGED``
+when it kept its value). Derived features (the cell in front of the agent) take part in
+preconditions but are never part of an effect: the caller recomputes them from the layout.
+
+A :class:`Rule` holds one or more disjoint AABIs (its precondition) and the effects observed
+under them with counts; effect probabilities are the maximum-likelihood estimate
+``count / total`` (the paper leaves the estimator open).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterator, Mapping, NamedTuple, Sequence
+
+import numpy as np
+from minigrid.core.actions import Actions
+
+from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
+from worldcloner_ros.world_model.interval import FeatureSpace, Interval
+
+#: Code of a categorical base feature an effect leaves as it was.
+UNCHANGED = -1
+#: MiniGrid action names, index == action code.
+ACTION_NAMES: tuple[str, ...] = tuple(a.name for a in Actions)
+NUM_ACTIONS = len(ACTION_NAMES)
+
+
+class Effect(NamedTuple):
+    """The change on base features (schema order of ``space.base``) and the outcome."""
+
+    changes: tuple[int, ...]
+    terminated: bool = False
+    goal_reached: bool = False
+
+    @classmethod
+    def between(cls, space: FeatureSpace, state: Sequence[int], next_state: Sequence[int], outcome: Outcome) -> "Effect":
+        """The effect that takes ``state`` to ``next_state`` (base features) with ``outcome``."""
+        changes = []
+        for i in space.base:
+            before, after = int(state[i]), int(next_state[i])
+            if space.ordinal[i]:
+                changes.append(after - before)
+            else:
+                changes.append(UNCHANGED if after == before else after)
+        return cls(tuple(changes), bool(outcome.terminated), bool(outcome.goal_reached))
+
+    @property
+    def outcome(self) -> Outcome:
+        return Outcome(self.terminated, self.goal_reached)
+
+    def deltas_and_sets(self, space: FeatureSpace) -> tuple[np.ndarray, np.ndarray]:
+        """(F,) ordinal deltas and (F,) categorical new codes (``UNCHANGED`` elsewhere)."""
+        delta = np.zeros(len(space), dtype=STATE_DTYPE)
+        sets = np.full(len(space), UNCHANGED, dtype=STATE_DTYPE)
+        for i, change in zip(space.base, self.changes):
+            if space.ordinal[i]:
+                delta[i] = change
+            else:
+                sets[i] = change
+        return delta, sets
+
+    def apply(self, space: FeatureSpace, state: np.ndarray) -> np.ndarray:
+        """The predicted next state: base features changed, derived features copied from input.
+
+        Ordinal results are clipped to the feature domain so a prediction is always a valid
+        state (only an over-general rule could step outside it).
+        """
+        delta, sets = self.deltas_and_sets(space)
+        out = np.where(sets != UNCHANGED, sets, np.asarray(state, dtype=STATE_DTYPE) + delta)
+        return np.clip(out, space.schema.lows, space.schema.highs).astype(STATE_DTYPE)
+
+    def explains(self, space: FeatureSpace, state: Sequence[int], next_state: Sequence[int], outcome: Outcome) -> bool:
+        """True iff applying the effect to ``state`` gives ``next_state`` and ``outcome``."""
+        return self == Effect.between(space, state, next_state, outcome)
+
+    def to_json(self, schema: FeatureSchema, space: FeatureSpace) -> dict[str, Any]:
+        """``{"changes": {feature: {"delta": d} | {"set": value name}}, "outcome": {...}}``."""
+        changes: dict[str, Any] = {}
+        for i, change in zip(space.base, self.changes):
+            feature = schema.features[i]
+            if space.ordinal[i]:
+                if change:
+                    changes[feature.name] = {"delta": change}
+            elif change != UNCHANGED:
+                changes[feature.name] = {"set": feature.values[change]}
+        return {"changes": changes, "outcome": self.outcome.to_json()}
+
+    @classmethod
+    def from_json(cls, schema: FeatureSchema, space: FeatureSpace, data: Mapping[str, Any]) -> "Effect":
+        by_axis = {schema.index(name): change for name, change in data["changes"].items()}
+        non_base = [schema.names[i] for i in by_axis if i not in space.base]
+        if non_base:
+            raise ValueError(f"effect changes derived features {non_base}; effects change base features only")
+        changes = []
+        for i in space.base:
+            change = by_axis.get(i)
+            feature = schema.features[i]
+            if space.ordinal[i]:
+                if change is not None and set(change) != {"delta"}:
+                    raise ValueError(f"effect on ordinal feature {feature.name!r} must be {{'delta': int}}, got {change!r}")
+                changes.append(0 if change is None else int(change["delta"]))
+            else:
+                if change is not None and set(change) != {"set"}:
+                    raise ValueError(f"effect on categorical feature {feature.name!r} must be {{'set': value name}}, got {change!r}")
+                changes.append(UNCHANGED if change is None else feature.code(change["set"]))
+        outcome = data["outcome"]
+        return cls(tuple(changes), bool(outcome["terminated"]), bool(outcome["goal_reached"]))
+
+
+class PreconditionBox:
+    """One AABI of a rule's precondition, with the effects observed inside it.
+
+    The per-box counts are the evidence that tells stochasticity apart from a too-general
+    rule: a point AABI that has itself been observed and now sees another effect is a state
+    with an effect distribution, not a region to split.
+    """
+
+    __slots__ = ("interval", "rule", "counts", "slot")
+
+    def __init__(self, interval: Interval, rule: "Rule", counts: dict[Effect, int] | None = None) -> None:
+        self.interval = interval
+        self.rule = rule
+        self.counts: dict[Effect, int] = counts if counts is not None else {}
+        self.slot = -1
+
+    @property
+    def observations(self) -> int:
+        return sum(self.counts.values())
+
+
+class Rule:
+    """<precondition (disjoint AABIs), action, effect distribution with counts>."""
+
+    __slots__ = ("id", "action", "boxes", "counts")
+
+    def __init__(self, rule_id: int, action: int) -> None:
+        self.id = rule_id
+        self.action = action
+        self.boxes: list[PreconditionBox] = []
+        self.counts: dict[Effect, int] = {}
+
+    @property
+    def precondition(self) -> list[Interval]:
+        return [box.interval for box in self.boxes]
+
+    @property
+    def support(self) -> frozenset[Effect]:
+        """The set of effects this rule has seen; it keys the rule within its action."""
+        return frozenset(self.counts)
+
+    @property
+    def is_stochastic(self) -> bool:
+        return len(self.counts) > 1
+
+    @property
+    def effect(self) -> Effect:
+        """The most likely effect (the earliest seen of equally likely ones)."""
+        return max(self.counts, key=self.counts.__getitem__)
+
+    def probability(self, effect: Effect) -> float:
+        return self.counts.get(effect, 0) / sum(self.counts.values())
+
+    def effects(self) -> Iterator[tuple[Effect, float]]:
+        total = sum(self.counts.values())
+        for effect, count in self.counts.items():
+            yield effect, count / total
+
+    def covers(self, state: Sequence[int]) -> bool:
+        return any(box.interval.contains(state) for box in self.boxes)
+
+    def __repr__(self) -> str:
+        return f"Rule(id={self.id}, action={ACTION_NAMES[self.action]}, boxes={len(self.boxes)}, counts={list(self.counts.values())})"

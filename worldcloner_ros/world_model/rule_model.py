@@ -1,0 +1,622 @@
+"""The interval-based symbolic world model: a rule set learned online by Algorithm 1.
+
+Every ``update(s, a, s', outcome)`` lands in exactly one of the paper's four cases, each a
+named method below:
+
+* ``_no_change``: a rule of action ``a`` whose AABI holds ``s`` has the observed effect;
+* ``_relax``: no AABI holds ``s``, a rule with the observed effect is relaxed (its AABI
+  expanded to ``s``); the expansion is re-checked against the other rules of ``a`` with the
+  interval separating-axis test and, on collision, cut back along a separating axis instead of
+  merging the rules;
+* ``_resolve_collision``: an AABI holds ``s`` but its rule has another effect; the AABI is
+  split by cutting ``s``'s value out of its widest axis (empty splits discarded), and ``s`` is
+  re-handled by relaxation or creation;
+* ``_create``: neither applies, a point AABI for ``s`` is created.
+
+Decisions the paper leaves open (docs/rule_model.md): a rule is keyed by (action, set of
+effects), so creation adds a point AABI to the rule with that action and effect if there is
+one; effect probabilities are counts; a point AABI that was itself observed and then sees a
+different effect becomes part of a stochastic rule (effect distribution) instead of being
+split away; ``forget_evidence()`` (called on a novelty event) makes post-novelty changes
+replace old effects instead of being taken for stochasticity.
+
+Speed: rules are grouped by action; each action has a bitset index (per feature and value,
+the set of AABIs allowing that value) so coverage of a state is one AND per feature; a memo
+keyed by (state, action) serves the common no-change path until ``version`` changes;
+``predict_batch`` compiles the index into numpy tables.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from enum import Enum
+from functools import reduce
+from operator import and_
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
+from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, masks_array
+from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
+
+#: Wire/persistence schema id of a serialised rule set.
+RULE_SET_SCHEMA = "rule_set/1"
+#: The memo of (state, action) -> AABI is dropped when it grows past this many entries.
+MEMO_LIMIT = 1 << 20
+#: Bits per word of the compiled predict_batch tables.
+WORD_BITS = 64
+
+
+class UpdateCase(str, Enum):
+    """Algorithm 1's four cases."""
+
+    NO_CHANGE = "no_change"
+    CREATION = "creation"
+    RELAXATION = "relaxation"
+    COLLISION_RESOLUTION = "collision_resolution"
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """Which case an update took and the rule that now explains the transition."""
+
+    case: UpdateCase
+    rule_id: int
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One prediction: base features from the most likely (or sampled) effect."""
+
+    next_state: np.ndarray
+    outcome: Outcome
+    rule_id: int
+    probability: float
+
+
+@dataclass(frozen=True)
+class BatchPrediction:
+    """``predict_batch`` result; rows with ``covered`` False copy the input state."""
+
+    next_states: np.ndarray
+    terminated: np.ndarray
+    goal_reached: np.ndarray
+    covered: np.ndarray
+    rule_ids: np.ndarray
+
+
+class FrozenModelError(RuntimeError):
+    """``update`` was called while learning is off (between convergence and detection)."""
+
+
+class _ActionIndex:
+    """Bitset index over one action's AABIs: ``bits[f][v]`` = slots of AABIs allowing v."""
+
+    def __init__(self, space: FeatureSpace) -> None:
+        self.space = space
+        self.slots: list[PreconditionBox | None] = []
+        self.free: list[int] = []
+        self.used = 0
+        # rows are indexed by the feature code itself (padded below the domain's low)
+        self.bits: list[list[int]] = [[0] * (low + size) for low, size in zip(space.lows, space.sizes)]
+
+    def add(self, box: PreconditionBox) -> None:
+        if self.free:
+            slot = self.free.pop()
+        else:
+            slot = len(self.slots)
+            self.slots.append(None)
+        self.slots[slot] = box
+        box.slot = slot
+        self.used |= 1 << slot
+        self._mark(box.interval, 1 << slot)
+
+    def remove(self, box: PreconditionBox) -> None:
+        bit = 1 << box.slot
+        self._unmark(box.interval, bit)
+        self.used &= ~bit
+        self.slots[box.slot] = None
+        self.free.append(box.slot)
+        box.slot = -1
+
+    def reshape(self, box: PreconditionBox, interval: Interval) -> None:
+        bit = 1 << box.slot
+        self._unmark(box.interval, bit)
+        box.interval = interval
+        self._mark(interval, bit)
+
+    def _mark(self, interval: Interval, bit: int) -> None:
+        for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
+            for b in bits_of(mask):
+                row[low + b] |= bit
+
+    def _unmark(self, interval: Interval, bit: int) -> None:
+        for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
+            for b in bits_of(mask):
+                row[low + b] &= ~bit
+
+    def covering(self, state: list[int]) -> PreconditionBox | None:
+        """The AABI holding ``state`` (AABIs of one action never overlap across rules)."""
+        hits = reduce(and_, map(list.__getitem__, self.bits, state), self.used)
+        return self.slots[(hits & -hits).bit_length() - 1] if hits else None
+
+    def overlapping(self, interval: Interval) -> list[PreconditionBox]:
+        hits = self.used
+        for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
+            allowed = 0
+            for b in bits_of(mask):
+                allowed |= row[low + b]
+            hits &= allowed
+            if not hits:
+                return []
+        return [self.slots[i] for i in bits_of(hits)]
+
+    def boxes(self) -> list[PreconditionBox]:
+        return [box for box in self.slots if box is not None]
+
+
+@dataclass
+class _Compiled:
+    """numpy form of the rule set for ``predict_batch`` (rebuilt when ``version`` changes)."""
+
+    version: int
+    offsets: np.ndarray  # (F,) row offset of each feature's values in a table
+    tables: list[np.ndarray | None]  # per action: (sum of domain sizes, W) uint64
+    box_rules: list[np.ndarray | None]  # per action: (B,) index into the rule arrays
+    deltas: np.ndarray  # (R, F)
+    sets: np.ndarray  # (R, F)
+    terminated: np.ndarray  # (R,)
+    goal_reached: np.ndarray  # (R,)
+    rule_ids: np.ndarray  # (R,)
+
+
+class RuleModel:
+    """Rules learned online from (s, a, s', outcome); predicts next state and outcome."""
+
+    def __init__(self, schema: FeatureSchema, num_actions: int = NUM_ACTIONS) -> None:
+        self.schema = schema
+        self.space = FeatureSpace.of(schema)
+        self.num_actions = num_actions
+        self.learning = True
+        self.version = 0
+        self._next_rule_id = 0
+        self._rules: dict[int, Rule] = {}
+        self._by_key: dict[tuple[int, frozenset[Effect]], Rule] = {}
+        self._index = [_ActionIndex(self.space) for _ in range(num_actions)]
+        self._memo: dict[tuple[bytes, int], tuple[PreconditionBox, dict[tuple[bytes, bool, bool], Effect]]] = {}
+        self._effect_arrays: dict[Effect, tuple[np.ndarray, np.ndarray]] = {}
+        self._compiled: _Compiled | None = None
+        base = list(self.space.base)
+        prefix = base == list(range(len(base)))
+        self._base_take = slice(0, len(base)) if prefix else np.asarray(base)
+        self._lows = schema.lows
+        self._highs = schema.highs
+        self._low_list: list[int] = self._lows.tolist()
+        self._high_list: list[int] = self._highs.tolist()
+
+    # -- queries -------------------------------------------------------------------------------
+
+    @property
+    def rules(self) -> list[Rule]:
+        return list(self._rules.values())
+
+    def rule(self, rule_id: int) -> Rule:
+        try:
+            return self._rules[rule_id]
+        except KeyError:
+            raise KeyError(f"no rule with id {rule_id}; rule ids: {sorted(self._rules)}") from None
+
+    def __len__(self) -> int:
+        return len(self._rules)
+
+    @property
+    def num_intervals(self) -> int:
+        return sum(len(rule.boxes) for rule in self._rules.values())
+
+    def covering_rule(self, state: np.ndarray, action: int) -> Rule | None:
+        box = self._index[self._check_action(action)].covering(self._as_list(state, "state"))
+        return None if box is None else box.rule
+
+    def predict(self, state: np.ndarray, action: int) -> Prediction | None:
+        """Most likely next state and outcome for (state, action); None: no rule applies."""
+        box = self._index[self._check_action(action)].covering(self._as_list(state, "state"))
+        if box is None:
+            return None
+        rule = box.rule
+        effect = rule.effect
+        return Prediction(self._apply(effect, state), effect.outcome, rule.id, rule.probability(effect))
+
+    def sample(self, state: np.ndarray, action: int, rng: np.random.Generator) -> Prediction | None:
+        """Like ``predict`` but draws the effect by its counts (stochastic rules)."""
+        box = self._index[self._check_action(action)].covering(self._as_list(state, "state"))
+        if box is None:
+            return None
+        rule = box.rule
+        effects = list(rule.counts)
+        weights = np.array([rule.counts[e] for e in effects], dtype=np.float64)
+        effect = effects[int(rng.choice(len(effects), p=weights / weights.sum()))]
+        return Prediction(self._apply(effect, state), effect.outcome, rule.id, rule.probability(effect))
+
+    def explains(self, prediction: Prediction, next_state: np.ndarray, outcome: Outcome) -> bool:
+        """True iff the prediction matches ``next_state`` on base features and the outcome."""
+        observed = np.asarray(next_state)
+        take = self._base_take
+        return bool(np.array_equal(prediction.next_state[take], observed[take])) and prediction.outcome == Outcome(bool(outcome.terminated), bool(outcome.goal_reached))
+
+    def predict_batch(self, states: np.ndarray, actions: np.ndarray) -> BatchPrediction:
+        """Vectorised ``predict`` for (N, F) states and (N,) actions (most likely effects)."""
+        states = np.asarray(states, dtype=STATE_DTYPE)
+        actions = np.asarray(actions)
+        n = len(self.space)
+        if states.ndim != 2 or states.shape[1] != n or actions.shape != (states.shape[0],):
+            raise ValueError(f"predict_batch: states must be (N, {n}) and actions (N,), got {states.shape} and {actions.shape}")
+        if np.any((states < self._lows) | (states > self._highs)):
+            raise ValueError(f"predict_batch: states outside the domains of schema {self.schema.name!r}")
+        if np.any((actions < 0) | (actions >= self.num_actions)):
+            raise ValueError(f"predict_batch: actions must lie in 0..{self.num_actions - 1}")
+        compiled = self._compile()
+        count = states.shape[0]
+        next_states = states.copy()
+        covered = np.zeros(count, dtype=bool)
+        rule_rows = np.zeros(count, dtype=np.intp)
+        codes = np.ascontiguousarray((states - self._lows + compiled.offsets).T.astype(np.intp))
+        groups = np.unique(actions)
+        for action in groups:
+            table = compiled.tables[action]
+            if table is None:
+                continue
+            rows = np.arange(count) if len(groups) == 1 else np.flatnonzero(actions == action)
+            picked = codes[:, rows]
+            words = table[picked[0]]
+            for f in range(1, n):
+                words &= table[picked[f]]
+            box, hit = _first_set_bit(words)
+            covered[rows] = hit
+            rule_rows[rows[hit]] = compiled.box_rules[action][box[hit]]
+        rows = np.flatnonzero(covered)
+        r = rule_rows[rows]
+        sets = compiled.sets[r]
+        moved = np.where(sets != UNCHANGED, sets, states[rows] + compiled.deltas[r])
+        next_states[rows] = np.clip(moved, self._lows, self._highs)
+        terminated = np.zeros(count, dtype=bool)
+        goal = np.zeros(count, dtype=bool)
+        terminated[rows] = compiled.terminated[r]
+        goal[rows] = compiled.goal_reached[r]
+        rule_ids = np.full(count, -1, dtype=np.int64)
+        rule_ids[rows] = compiled.rule_ids[r]
+        return BatchPrediction(next_states, terminated, goal, covered, rule_ids)
+
+    # -- Algorithm 1 ---------------------------------------------------------------------------
+
+    def update(self, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome) -> UpdateResult:
+        """Learn from one transition; returns the case taken and the explaining rule."""
+        if not self.learning:
+            raise FrozenModelError("rule model is frozen (learning=False): set model.learning = True to update it")
+        state = np.asarray(state, dtype=STATE_DTYPE)
+        next_state = np.asarray(next_state, dtype=STATE_DTYPE)
+        memo_key = (state.tobytes(), action)
+        next_key = (next_state[self._base_take].tobytes(), bool(outcome.terminated), bool(outcome.goal_reached))
+        memo = self._memo.get(memo_key)
+        if memo is not None:
+            effect = memo[1].get(next_key)
+            if effect is not None:
+                return self._no_change(memo[0], effect)
+        action = self._check_action(action)
+        s = self._as_list(state, "state")
+        effect = Effect.between(self.space, s, self._as_list(next_state, "next_state"), outcome)
+        box = self._index[action].covering(s)
+        if box is not None and effect in box.rule.counts:
+            result = self._no_change(box, effect)
+        elif box is not None:
+            result = self._resolve_collision(box, s, action, effect)
+        else:
+            result = self._relax(s, action, effect) or self._create(s, action, effect)
+        self._remember(memo_key, next_key, s, action, effect)
+        return result
+
+    def update_batch(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray, terminated: np.ndarray, goal_reached: np.ndarray) -> list[UpdateResult]:
+        """``update`` for each row of a transition batch, in order."""
+        states = np.asarray(states, dtype=STATE_DTYPE)
+        next_states = np.asarray(next_states, dtype=STATE_DTYPE)
+        outcomes = [Outcome(bool(t), bool(g)) for t, g in zip(terminated, goal_reached)]
+        return [self.update(s, int(a), sn, o) for s, a, sn, o in zip(states, actions, next_states, outcomes)]
+
+    def _no_change(self, box: PreconditionBox, effect: Effect) -> UpdateResult:
+        """Case 1: the AABI holding s belongs to a rule with the observed effect."""
+        rule = box.rule
+        before = rule.effect if rule.is_stochastic else None
+        box.counts[effect] = box.counts.get(effect, 0) + 1
+        rule.counts[effect] += 1
+        if before is not None and rule.effect != before:
+            self._changed()  # the most likely effect flipped: compiled predictions are stale
+        return UpdateResult(UpdateCase.NO_CHANGE, rule.id)
+
+    def _create(self, s: list[int], action: int, effect: Effect) -> UpdateResult:
+        """Case 2: a point AABI for s, in the rule of this action and effect (new if none)."""
+        rule = self._by_key.get((action, frozenset((effect,)))) or self._new_rule(action, (effect,))
+        self._add_box(rule, PreconditionBox(Interval.point(self.space, s), rule, {effect: 1}))
+        rule.counts[effect] = rule.counts.get(effect, 0) + 1
+        self._changed()
+        return UpdateResult(UpdateCase.CREATION, rule.id)
+
+    def _relax(self, s: list[int], action: int, effect: Effect) -> UpdateResult | None:
+        """Case 3: expand the AABI of a rule with this effect that grows least to hold s.
+
+        The expanded AABI is re-checked against every other AABI of the action; a collision
+        is resolved by cutting the expansion back along a separating axis (never by merging
+        rules). Same-rule AABIs the expansion swallows are absorbed. None if no rule with the
+        effect can take s without covering another rule's AABI.
+        """
+        index = self._index[action]
+        point = Interval.point(self.space, s)
+        candidates = []
+        for rule in self._by_key.values():
+            if rule.action == action and effect in rule.counts:
+                for box in rule.boxes:
+                    hull = box.interval.hull(point)
+                    candidates.append((hull.volume - box.interval.volume, len(candidates), box, hull))
+        candidates.sort(key=lambda c: (c[0], c[1]))
+        for _, _, box, hull in candidates:
+            relaxed = self._cut_back(index, box, point, hull)
+            if relaxed is None:
+                continue
+            interval, absorbed = relaxed
+            rule = box.rule
+            for other in absorbed:
+                for e, count in other.counts.items():
+                    box.counts[e] = box.counts.get(e, 0) + count
+                self._remove_box(other)
+            index.reshape(box, interval)
+            box.counts[effect] = box.counts.get(effect, 0) + 1
+            rule.counts[effect] += 1
+            self._changed()
+            return UpdateResult(UpdateCase.RELAXATION, rule.id)
+        return None
+
+    def _cut_back(self, index: _ActionIndex, box: PreconditionBox, point: Interval, hull: Interval) -> tuple[Interval, list[PreconditionBox]] | None:
+        """The relaxed AABI after collision checks, and the same-rule AABIs it absorbs."""
+        keep = [a | b for a, b in zip(box.interval.masks, point.masks)]
+        others = [other for other in index.overlapping(hull) if other is not box]
+        for other in others:
+            if other.rule is not box.rule and hull.overlaps(other.interval):
+                hull = hull.avoiding(other.interval, keep)
+                if hull is None:
+                    return None
+        same = [other for other in others if other.rule is box.rule]
+        partial = True
+        while partial:
+            partial = False
+            for other in same:
+                if hull.overlaps(other.interval) and not other.interval.issubset(hull):
+                    hull = hull.avoiding(other.interval, keep)
+                    if hull is None:
+                        return None
+                    partial = True
+        return hull, [other for other in same if other.interval.issubset(hull)]
+
+    def _resolve_collision(self, box: PreconditionBox, s: list[int], action: int, effect: Effect) -> UpdateResult:
+        """Case 4: s lies in an AABI whose rule has another effect.
+
+        A point AABI that was itself observed joins the stochastic rule whose effect set adds
+        this effect (same precondition, different effects = an effect distribution).
+        Otherwise the AABI is split by cutting s's value out of its widest axis, empty splits
+        are discarded, and s is re-handled by relaxation or creation.
+        """
+        rule = box.rule
+        if box.interval.is_point and box.observations > 0:
+            target = self._by_key.get((action, rule.support | {effect})) or self._new_rule(action, ())
+            self._remove_box(box)
+            box.counts[effect] = box.counts.get(effect, 0) + 1
+            box.rule = target
+            self._add_box(target, box)
+            for e, count in box.counts.items():
+                target.counts[e] = target.counts.get(e, 0) + count
+            self._by_key[(action, target.support)] = target
+            self._changed()
+            return UpdateResult(UpdateCase.COLLISION_RESOLUTION, target.id)
+        axis = box.interval.split_axis()
+        halves = [] if axis is None else box.interval.split(s, axis)
+        for half in halves:  # added before the old AABI goes, so the rule survives a split
+            self._add_box(rule, PreconditionBox(half, rule))
+        self._remove_box(box)
+        self._changed()
+        handled = self._relax(s, action, effect) or self._create(s, action, effect)
+        return UpdateResult(UpdateCase.COLLISION_RESOLUTION, handled.rule_id)
+
+    # -- rule set bookkeeping --------------------------------------------------------------
+
+    def _new_rule(self, action: int, effects: Iterable[Effect]) -> Rule:
+        rule = Rule(self._next_rule_id, action)
+        self._next_rule_id += 1
+        self._rules[rule.id] = rule
+        effects = tuple(effects)
+        if effects:
+            self._by_key[(action, frozenset(effects))] = rule
+        return rule
+
+    def _add_box(self, rule: Rule, box: PreconditionBox) -> None:
+        rule.boxes.append(box)
+        self._index[rule.action].add(box)
+
+    def _remove_box(self, box: PreconditionBox) -> None:
+        rule = box.rule
+        rule.boxes.remove(box)
+        self._index[rule.action].remove(box)
+        if not rule.boxes:
+            del self._rules[rule.id]
+            if self._by_key.get((rule.action, rule.support)) is rule:
+                del self._by_key[(rule.action, rule.support)]
+
+    def _changed(self) -> None:
+        self.version += 1
+        self._memo.clear()
+
+    def _remember(self, memo_key: tuple[bytes, int], next_key: tuple[bytes, bool, bool], s: list[int], action: int, effect: Effect) -> None:
+        box = self._index[action].covering(s)
+        if box is None or effect not in box.rule.counts:
+            return
+        if len(self._memo) >= MEMO_LIMIT:
+            self._memo.clear()
+        entry = self._memo.setdefault(memo_key, (box, {}))
+        entry[1][next_key] = effect
+
+    def forget_evidence(self) -> None:
+        """Drop per-AABI observation counts (rule counts stay), e.g. on a novelty event.
+
+        After this, a point AABI that sees a new effect is replaced (split away) rather than
+        taken as evidence of a stochastic transition: post-novelty changes overwrite the
+        pre-novelty effects instead of averaging with them.
+        """
+        for rule in self._rules.values():
+            for box in rule.boxes:
+                box.counts = {}
+        self._changed()
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _check_action(self, action: int) -> int:
+        action = int(action)
+        if not 0 <= action < self.num_actions:
+            raise ValueError(f"action {action} out of range 0..{self.num_actions - 1} ({', '.join(ACTION_NAMES[: self.num_actions])})")
+        return action
+
+    def _as_list(self, state: np.ndarray, what: str) -> list[int]:
+        values = np.asarray(state).tolist()
+        if len(values) != len(self.space) or not all(lo <= v <= hi for v, lo, hi in zip(values, self._low_list, self._high_list)):
+            raise ValueError(f"{what} {values} is not a valid state of schema {self.schema.name!r} (expected {len(self.space)} features within {list(zip(self._low_list, self._high_list))})")
+        return values
+
+    def _apply(self, effect: Effect, state: np.ndarray) -> np.ndarray:
+        arrays = self._effect_arrays.get(effect)
+        if arrays is None:
+            arrays = self._effect_arrays[effect] = effect.deltas_and_sets(self.space)
+        delta, sets = arrays
+        out = np.where(sets != UNCHANGED, sets, np.asarray(state, dtype=STATE_DTYPE) + delta)
+        return np.clip(out, self._lows, self._highs).astype(STATE_DTYPE)
+
+    def _compile(self) -> _Compiled:
+        compiled = self._compiled
+        if compiled is not None and compiled.version == self.version:
+            return compiled
+        n = len(self.space)
+        rules = list(self._rules.values())
+        position = {rule.id: i for i, rule in enumerate(rules)}
+        deltas = np.zeros((len(rules), n), dtype=STATE_DTYPE)
+        sets = np.full((len(rules), n), UNCHANGED, dtype=STATE_DTYPE)
+        for i, rule in enumerate(rules):
+            deltas[i], sets[i] = rule.effect.deltas_and_sets(self.space)
+        sizes = np.array(self.space.sizes)
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
+        tables: list[np.ndarray | None] = []
+        box_rules: list[np.ndarray | None] = []
+        for index in self._index:
+            boxes = index.boxes()
+            if not boxes:
+                tables.append(None)
+                box_rules.append(None)
+                continue
+            masks = masks_array([box.interval for box in boxes], n)
+            allowed = np.concatenate([((masks[:, f : f + 1] >> np.arange(size)) & 1).astype(bool) for f, size in enumerate(self.space.sizes)], axis=1)
+            words = -(-len(boxes) // WORD_BITS)
+            packed = np.zeros((words * 8, allowed.shape[1]), dtype=np.uint8)
+            packed[: -(-len(boxes) // 8)] = np.packbits(allowed, axis=0, bitorder="little")
+            tables.append(np.ascontiguousarray(packed.T).view("<u8"))
+            box_rules.append(np.array([position[box.rule.id] for box in boxes], dtype=np.intp))
+        compiled = _Compiled(
+            self.version, offsets, tables, box_rules, deltas, sets,
+            np.array([r.effect.terminated for r in rules], dtype=bool),
+            np.array([r.effect.goal_reached for r in rules], dtype=bool),
+            np.array([r.id for r in rules], dtype=np.int64),
+        )
+        self._compiled = compiled
+        return compiled
+
+    # -- serialisation -------------------------------------------------------------------------
+
+    def to_json(self) -> dict[str, Any]:
+        """Readable rule set (feature and value names), valid against rule_set.schema.json."""
+        rules = []
+        for rule in self._rules.values():
+            effects = list(rule.counts)
+            rules.append({
+                "id": rule.id,
+                "action": ACTION_NAMES[rule.action],
+                "effects": [dict(e.to_json(self.schema, self.space), count=rule.counts[e]) for e in effects],
+                "precondition": [
+                    {"interval": box.interval.to_json(), "counts": [box.counts.get(e, 0) for e in effects]}
+                    for box in rule.boxes
+                ],
+            })
+        return {
+            "schema": RULE_SET_SCHEMA,
+            "feature_schema": self.schema.to_json(),
+            "num_actions": self.num_actions,
+            "version": self.version,
+            "next_rule_id": self._next_rule_id,
+            "rules": rules,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "RuleModel":
+        """Inverse of ``to_json`` (validates against the JSON Schema first)."""
+        from worldcloner_ros.world_model.serialization import validate_rule_set
+
+        validate_rule_set(data)
+        model = cls(FeatureSchema.from_json(data["feature_schema"]), int(data["num_actions"]))
+        for entry in data["rules"]:
+            action = ACTION_NAMES.index(entry["action"])
+            if action >= model.num_actions:
+                raise ValueError(f"rule {entry['id']}: action {entry['action']!r} outside the model's {model.num_actions} actions")
+            effects = [Effect.from_json(model.schema, model.space, e) for e in entry["effects"]]
+            rule = Rule(int(entry["id"]), model._check_action(action))
+            rule.counts = {e: int(spec["count"]) for e, spec in zip(effects, entry["effects"])}
+            model._rules[rule.id] = rule
+            model._by_key[(action, rule.support)] = rule
+            for spec in entry["precondition"]:
+                if len(spec["counts"]) != len(effects):
+                    raise ValueError(f"rule {rule.id}: precondition counts {spec['counts']} do not match its {len(effects)} effects")
+                interval = Interval.from_json(model.space, spec["interval"])
+                clash = model._index[action].overlapping(interval)
+                if clash:
+                    raise ValueError(f"rule {rule.id}: AABI {interval.to_json()} overlaps an AABI of rule {clash[0].rule.id} for the same action; AABIs of one action must be disjoint")
+                counts = {e: int(c) for e, c in zip(effects, spec["counts"]) if c}
+                model._add_box(rule, PreconditionBox(interval, rule, counts))
+        model.version = int(data["version"])
+        model._next_rule_id = int(data["next_rule_id"])
+        return model
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the JSON rule set atomically (temp file in the same folder, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(self.to_json(), f, indent=1)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> "RuleModel":
+        with open(path) as f:
+            return cls.from_json(json.load(f))
+
+
+def _first_set_bit(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of (N, W) uint64 words: index of the lowest set bit and whether any is set."""
+    nonzero = words != 0
+    hit = nonzero.any(axis=1)
+    word = nonzero.argmax(axis=1)
+    value = words[np.arange(words.shape[0]), word]
+    lowest = value & (~value + np.uint64(1))
+    bit = np.frexp(lowest.astype(np.float64))[1] - 1
+    return word * WORD_BITS + bit, hit
