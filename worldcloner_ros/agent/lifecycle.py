@@ -234,7 +234,7 @@ class WorldClonerAgent:
         for i in range(len(step.actions)):
             outcome = Outcome(bool(step.terminated[i]), bool(step.goal_reached[i]))
             s, a, s2 = step.prior_states[i], int(step.actions[i]), step.next_states[i]
-            start = StartState(s, step.prior_layouts[i], int(step.step_index[i]))
+            start = StartState(s, step.prior_layouts[i], int(step.step_index[i]) - 1)  # 1-based index of this step
             if self.detector is not None:
                 event = self.detector.observe(s, a, s2, outcome)
                 if event is not None:
