@@ -1,0 +1,192 @@
+"""The wire codec: loss-free round trips of real env traffic, and every kind of bad input
+rejected with a WireError that names what was wrong (never another exception)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from jsonschema import Draft202012Validator
+
+from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.nodes.codec import (
+    NUM_ACTIONS,
+    ActionBatch,
+    Codec,
+    EnvReset,
+    Expectation,
+    RejectKind,
+    TransitionBatch,
+    WireError,
+    decode_array,
+    default_codec,
+    encode_array,
+    schema_dir,
+)
+from worldcloner_ros.nodes.env_server import LockstepEnvServer
+
+ENV_ID = "NovGrid-LavaProof-8x8-v0"  # lava is deadly pre-novelty: random walks end episodes often
+NUM_ENVS = 6
+SEED = 3
+STEPS = 60
+
+
+@pytest.fixture(scope="module")
+def codec() -> Codec:
+    return default_codec()
+
+
+@pytest.fixture(scope="module")
+def traffic(codec: Codec) -> tuple[LockstepEnvServer, list[str], list[object]]:
+    """A server over a real NovGridBatch, its reset reply and STEPS transition batches (wire
+    texts), beside the BatchSteps of an identical in-process env fed the same actions."""
+    server = LockstepEnvServer(NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED), ENV_ID, codec)
+    twin = NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED)
+    texts = [server.reset()]
+    twin.reset()
+    rng = np.random.default_rng(SEED)
+    steps = []
+    for seq in range(1, STEPS + 1):
+        actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
+        texts.append(server.handle_actions(ActionBatch(seq, ENV_ID, actions).to_wire(codec)).text)
+        steps.append(twin.step(actions))
+    return server, texts, steps
+
+
+def test_every_schema_file_is_valid_draft_2020_12() -> None:
+    for path in sorted(schema_dir().glob("*.schema.json")):
+        Draft202012Validator.check_schema(json.loads(path.read_text()))
+
+
+def test_transition_batches_round_trip_equal_to_in_process_steps(codec: Codec, traffic) -> None:
+    server, texts, steps = traffic
+    expect = Expectation(ENV_ID, NUM_ENVS, len(server.env.schema), server.env.schema.lows, server.env.schema.highs)
+    reset = EnvReset.from_wire(codec, texts[0], expect)
+    assert reset.seq == 1 and reset.num_envs == NUM_ENVS and reset.layouts.shape == (NUM_ENVS, 8, 8, 3)
+    ended = 0
+    for seq, (text, step) in enumerate(zip(texts[1:], steps), start=1):
+        batch = TransitionBatch.from_wire(codec, text, expect)
+        assert batch.seq == seq and batch.session == server.session
+        for name in ("prior_states", "actions", "next_states", "rewards", "terminated", "goal_reached", "truncated", "obs", "step_index"):
+            np.testing.assert_array_equal(getattr(batch, name), getattr(step, name), err_msg=name)
+        done = step.terminated | step.truncated
+        np.testing.assert_array_equal(batch.terminal_obs, step.terminal_obs[done])
+        np.testing.assert_array_equal(batch.episode_returns[done], step.episode_returns[done])
+        ended += int(done.sum())
+    assert ended > 0, "the traffic must include finished episodes (terminal_obs / new_layouts rows)"
+
+
+def test_repeated_seq_republishes_without_stepping_and_other_seqs_are_rejected(codec: Codec, traffic) -> None:
+    server, texts, _ = traffic
+    steps_before = server.env.total_steps
+    again = server.handle_actions(ActionBatch(server.seq, ENV_ID, np.zeros(NUM_ENVS, int)).to_wire(codec))
+    assert again.repeated and again.text == texts[-1] and server.env.total_steps == steps_before
+    for seq in (server.seq - 1, server.seq + 2, 0):
+        with pytest.raises(WireError, match=f"seq {seq}, expected {server.seq + 1}") as info:
+            server.handle_actions(ActionBatch(seq, ENV_ID, np.zeros(NUM_ENVS, int)).to_wire(codec))
+        assert info.value.kind is RejectKind.SEQUENCE
+    assert server.env.total_steps == steps_before
+
+
+def _action_text(**fields: object) -> str:
+    payload = {"schema": "action_batch/1", "seq": 1, "env_id": ENV_ID, "actions": [0] * NUM_ENVS}
+    payload.update(fields)
+    return json.dumps(payload)
+
+
+@pytest.mark.parametrize(("text", "kind", "message"), [
+    ("{not json", RejectKind.MALFORMED_JSON, "malformed JSON"),
+    ("[1, 2]", RejectKind.SCHEMA_INVALID, "expected a JSON object"),
+    (_action_text(schema="action_batch/2"), RejectKind.SCHEMA_VERSION, "expected \"schema\": 'action_batch/1', got 'action_batch/2'"),
+    (_action_text(actions=[0, 0, 0, 9, 0, 0]), RejectKind.SCHEMA_INVALID, r"actions\[3\]: 9 is greater than the maximum of 6"),
+    (_action_text(actions=[0, 0, 0]), RejectKind.BATCH_SIZE, "batch of 3 env copies, expected 6"),
+    (_action_text(env_id="MiniGrid-Empty-5x5-v0"), RejectKind.ENV_ID, "unknown env id 'MiniGrid-Empty-5x5-v0'"),
+    (_action_text(seq=-1), RejectKind.SCHEMA_INVALID, "field seq"),
+    (_action_text(extra=1), RejectKind.SCHEMA_INVALID, "extra"),
+])
+def test_bad_action_batches_name_what_was_wrong(codec: Codec, text: str, kind: RejectKind, message: str) -> None:
+    with pytest.raises(WireError, match=message) as info:
+        ActionBatch.from_wire(codec, text, Expectation(ENV_ID, NUM_ENVS))
+    assert info.value.kind is kind
+
+
+def test_encode_refuses_to_send_an_invalid_payload(codec: Codec) -> None:
+    with pytest.raises(WireError, match="actions"):
+        ActionBatch(1, ENV_ID, np.array([NUM_ACTIONS])).to_wire(codec)
+
+
+def test_array_encoding_round_trips_and_checks_dtype_shape_and_length() -> None:
+    array = np.arange(24, dtype=np.int32).reshape(2, 3, 4)
+    obj = encode_array(array)
+    np.testing.assert_array_equal(decode_array(obj, "x", "int32", (2, None, 4)), array)
+    for dtype, shape, message in (("uint8", (2, 3, 4), "dtype"), ("int32", (2, 4, 4), "shape"), ("int32", (2, 3), "shape")):
+        with pytest.raises(WireError, match=message):
+            decode_array(obj, "x", dtype, shape)
+    with pytest.raises(WireError, match="bytes do not fill"):
+        decode_array({**obj, "data": obj["data"][:-8]}, "x", "int32", (2, 3, 4))
+
+
+def _mutations(text: str, schema_lows: np.ndarray) -> list[tuple[str, str]]:
+    """Hostile variants of a valid transition batch: (text, expected message fragment)."""
+    payload = json.loads(text)
+    out = []
+    wrong_shape = dict(payload)
+    wrong_shape["obs"] = {**payload["obs"], "shape": [NUM_ENVS, 7, 7]}
+    out.append((json.dumps(wrong_shape), "obs: shape"))
+    bad_state = dict(payload)
+    states = np.frombuffer(__import__("base64").b64decode(payload["prior_states"]["data"]), "<i4").reshape(payload["prior_states"]["shape"]).copy()
+    states[0, 0] = schema_lows[0] - 1
+    bad_state["prior_states"] = encode_array(states.astype(np.int32))
+    out.append((json.dumps(bad_state), r"prior_states\[0\]\[0\]: value -1 outside"))
+    nan_rewards = dict(payload)
+    nan_rewards["rewards"] = encode_array(np.full(NUM_ENVS, np.nan, np.float32))
+    out.append((json.dumps(nan_rewards), "non-finite"))
+    return out
+
+
+def test_hostile_transition_batches_are_rejected_with_content_errors(codec: Codec, traffic) -> None:
+    server, texts, _ = traffic
+    schema = server.env.schema
+    expect = Expectation(ENV_ID, NUM_ENVS, len(schema), schema.lows, schema.highs)
+    for text, message in _mutations(texts[1], schema.lows):
+        with pytest.raises(WireError, match=message) as info:
+            TransitionBatch.from_wire(codec, text, expect)
+        assert info.value.kind is RejectKind.CONTENT
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20),
+    lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=10), children, max_size=5),
+    max_leaves=20,
+)
+
+
+def _near_valid(draw_payload: dict) -> st.SearchStrategy[str]:
+    """A valid payload with one field replaced by an arbitrary JSON value (or removed)."""
+    keys = sorted(draw_payload)
+    return st.tuples(st.sampled_from(keys), _json_values, st.booleans()).map(
+        lambda kv: json.dumps({k: v for k, v in {**draw_payload, kv[0]: kv[1]}.items() if not (kv[2] and k == kv[0])})
+    )
+
+
+@settings(max_examples=400, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_decoding_anything_raises_only_wire_errors(codec: Codec, traffic, data: st.DataObject) -> None:
+    server, texts, _ = traffic
+    schema = server.env.schema
+    expect = Expectation(ENV_ID, NUM_ENVS, len(schema), schema.lows, schema.highs)
+    decoders = (
+        lambda t: TransitionBatch.from_wire(codec, t, expect),
+        lambda t: ActionBatch.from_wire(codec, t, expect),
+        lambda t: EnvReset.from_wire(codec, t, expect),
+    )
+    valid = (texts[1], _action_text(), texts[0])
+    which = data.draw(st.integers(0, len(decoders) - 1))
+    text = data.draw(st.text(max_size=200) | _json_values.map(json.dumps) | _near_valid(json.loads(valid[which])))
+    try:
+        decoders[which](text)
+    except WireError as error:
+        assert str(error)

@@ -1,0 +1,119 @@
+"""rule_model_node: learns the interval rule model from the real transition stream, then,
+frozen, watches it with the novelty detector.
+
+Subscribes ``/worldcloner/env/transitions``; publishes ``/worldcloner/novelty`` (novelty_event,
+latched) and ``/worldcloner/rules`` (rule_set snapshots, latched, when the version changed);
+services ``/worldcloner/rule_model/dump_rules`` (Trigger: the rule set JSON in ``message``) and
+``/worldcloner/rule_model/set_learning`` (SetBool). The rule set is saved atomically to
+``state_file`` and reloaded from it on restart. The logic is
+:class:`~worldcloner_ros.nodes.rule_server.RuleModelServer`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import gymnasium as gym
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+
+import worldcloner_ros.envs  # noqa: F401  (registers the NovGrid gymnasium ids)
+from worldcloner_ros.nodes import names, qos
+from worldcloner_ros.nodes.codec import WireError, default_codec
+from worldcloner_ros.nodes.rule_server import RuleModelServer
+from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
+
+#: Where the rule set is persisted when ``state_file`` is left empty (under ROS_HOME).
+DEFAULT_STATE_NAME = "worldcloner/rule_model.json"
+
+PARAMS = (
+    Param("env_id", "NovGrid-LavaHurts-8x8-v0", "gymnasium id of the env whose transitions arrive (others are rejected)"),
+    Param("state_file", "", "rule set persisted here atomically and reloaded on restart (empty: $ROS_HOME/" + DEFAULT_STATE_NAME + ")"),
+    Param("rules_file", "", "rule set JSON to start from, deployed frozen (ignored when state_file exists); empty: start empty"),
+    Param("learning", True, "with no rule set loaded: start learning (true) or frozen with the detector on (false)"),
+    Param("detector_n", 2, "novelty detector's n: consecutive violations of one rule / failures of one state"),
+    Param("freeze_after_transitions", 0, "freeze (detector on) after learning from this many transitions (0: only via set_learning)"),
+    Param("relearn_on_novelty", True, "resume learning on the first novelty event (the adapt phase)"),
+    Param("save_period_s", 0.5, "check this often whether the rule set changed and save it"),
+    Param("rules_period_s", 1.0, "publish a rules snapshot this often when the version changed"),
+    DIAGNOSTICS_PERIOD,
+)
+
+
+def _ros_home() -> Path:
+    return Path(os.environ.get("ROS_HOME", Path.home() / ".ros"))
+
+
+class RuleModelNode(Node):
+    """Thin ROS front of :class:`RuleModelServer`."""
+
+    def __init__(self) -> None:
+        super().__init__(names.RULE_MODEL_NODE, namespace=names.NAMESPACE)
+        p = declare_params(self, PARAMS)
+        schema = gym.make(p["env_id"]).unwrapped.feature_schema
+        state_file = Path(p["state_file"]) if p["state_file"] else _ros_home() / DEFAULT_STATE_NAME
+        self.server = RuleModelServer(
+            schema, p["env_id"], default_codec(), state_file=state_file,
+            rules_file=Path(p["rules_file"]) if p["rules_file"] else None, learning=p["learning"],
+            detector_n=p["detector_n"], freeze_after=p["freeze_after_transitions"], relearn_on_novelty=p["relearn_on_novelty"],
+        )
+        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model")
+        self.diagnostics.counts = self.server.counts
+        self._novelty = self.create_publisher(String, names.NOVELTY, qos.NOVELTY)
+        self._rules = self.create_publisher(String, names.RULES, qos.RULES)
+        self._transitions_topic = self.resolve_topic_name(names.TRANSITIONS)
+        self.create_subscription(String, names.TRANSITIONS, self._on_transitions, qos.TRANSITIONS)
+        self.create_service(Trigger, names.DUMP_RULES, self._on_dump)
+        self.create_service(SetBool, names.SET_LEARNING, self._on_set_learning)
+        self.create_timer(p["save_period_s"], self.server.save_if_changed)
+        self.create_timer(p["rules_period_s"], self._publish_rules)
+        self._published_version = -1
+        self._publish_rules()
+        origin = f"reloaded from {self.server.loaded_from}" if self.server.loaded_from else "empty"
+        mode = "learning" if self.server.model.learning else "frozen, detector on"
+        self.get_logger().info(f"rule model for {p['env_id']}: {len(self.server.model)} rules ({origin}), {mode}; saving to {state_file}")
+
+    def _on_transitions(self, msg: String) -> None:
+        try:
+            report = self.server.handle_transitions(msg.data)
+        except WireError as error:
+            self.diagnostics.reject(error, self._transitions_topic)
+            return
+        for text in report.novelty_events:
+            self._novelty.publish(String(data=text))
+            self.get_logger().warning(f"novelty detected: {text}")
+            self._publish_rules()
+        self.diagnostics.values.update(learning=str(self.server.model.learning), num_rules=str(len(self.server.model)), rules_version=str(self.server.version))
+
+    def _publish_rules(self) -> None:
+        if self.server.version == self._published_version:
+            return
+        self._rules.publish(String(data=self.server.rule_set()))
+        self._published_version = self.server.version
+        self.diagnostics.count("rule_snapshots_published")
+
+    def _on_dump(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.message = self.server.rule_set()
+        response.success = True
+        return response
+
+    def _on_set_learning(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        response.message = self.server.set_learning(bool(request.data))
+        response.success = True
+        self.get_logger().info(f"set_learning({request.data}): {response.message}")
+        self._publish_rules()
+        return response
+
+    def close(self) -> None:
+        """Flush the rule set on a clean shutdown (a kill -9 keeps the last periodic save)."""
+        self.server.save_if_changed()
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(RuleModelNode, args)
+
+
+if __name__ == "__main__":
+    main()

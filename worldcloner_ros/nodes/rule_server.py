@@ -1,0 +1,190 @@
+"""What rule_model_node does with the transition stream, without ROS.
+
+Learning: every real transition updates the :class:`RuleModel` (Algorithm 1). Frozen: the
+:class:`NoveltyDetector` checks every transition; its first event is published and, with
+``relearn_on_novelty``, learning resumes (the paper's adapt phase). Sequence numbers keep the
+stream honest: a republished batch (same session, seq already seen) is skipped so nothing is
+learned twice, a gap is counted, and a new env session starts a fresh count. The rule set is
+saved atomically whenever it changed, so a restart (even after ``kill -9``) reloads it, and
+the learn/frozen switch beside it (``<state_file>.mode.json``: the rule set format has no
+place for it), so a restarted node resumes in the phase it was in.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from worldcloner_ros.envs import Outcome
+from worldcloner_ros.envs.features import FeatureSchema
+from worldcloner_ros.nodes.codec import Codec, Expectation, TransitionBatch
+from worldcloner_ros.world_model import NoveltyDetector, RuleModel
+
+#: Wire name of a rule set snapshot (engineer B's schema).
+RULE_SET = "rule_set"
+#: Suffix of the file beside the state file that keeps the learn/frozen switch.
+MODE_SUFFIX = ".mode.json"
+
+
+@dataclass(frozen=True)
+class StreamReport:
+    """What one transition batch did: novelty payloads to publish, and whether it was new."""
+
+    novelty_events: list[str]
+    accepted: bool
+
+
+class RuleModelServer:
+    """Owns the rule model, the detector, the learn/frozen switch and the persisted file."""
+
+    def __init__(
+        self,
+        schema: FeatureSchema,
+        env_id: str,
+        codec: Codec,
+        *,
+        state_file: Path | None,
+        rules_file: Path | None,
+        learning: bool,
+        detector_n: int,
+        freeze_after: int,
+        relearn_on_novelty: bool,
+    ) -> None:
+        self.codec = codec
+        self.env_id = env_id
+        self.schema = schema
+        self.state_file = state_file
+        self.freeze_after = freeze_after
+        self.relearn_on_novelty = relearn_on_novelty
+        self.detector_n = detector_n
+        self.counts: Counter[str] = Counter()
+        self.expect = Expectation(env_id=env_id, num_features=len(schema), state_lows=schema.lows, state_highs=schema.highs)
+        self.loaded_from: Path | None = None
+        if state_file is not None and state_file.exists():
+            self.model, self.loaded_from = RuleModel.load(state_file), state_file
+            self.model.learning = _read_mode(state_file, default=learning)
+        elif rules_file is not None:
+            self.model, self.loaded_from = RuleModel.load(rules_file), rules_file
+            self.model.learning = False  # a shipped rule set is a converged one: deploy it frozen
+        else:
+            self.model = RuleModel(schema)
+            self.model.learning = learning
+        self.detector = NoveltyDetector(self.model, n=detector_n)
+        self.novelty_events = 0
+        self.transitions_seen = 0
+        self._saved_version = self.model.version if self.loaded_from == state_file else -1
+        self._session: str | None = None
+        self._last_seq = 0
+
+    # -- the stream ---------------------------------------------------------------------------
+
+    def handle_transitions(self, text: str) -> StreamReport:
+        """Learn from or check one transition batch (raises ``WireError`` if it is invalid)."""
+        batch = TransitionBatch.from_wire(self.codec, text, self.expect)
+        if batch.session != self._session:
+            self._session, self._last_seq = batch.session, batch.seq - 1
+            self.counts["env_sessions"] += 1
+        if batch.seq <= self._last_seq:
+            self.counts["transition_batches_duplicate"] += 1
+            return StreamReport([], accepted=False)
+        self.counts["transition_batches_missed"] += batch.seq - self._last_seq - 1
+        self._last_seq = batch.seq
+        events = []
+        for i in range(batch.num_envs):
+            event = self._observe(batch, i)
+            if event is not None:
+                events.append(event)
+        self.counts["transition_batches_accepted"] += 1
+        return StreamReport(events, accepted=True)
+
+    def _observe(self, batch: TransitionBatch, i: int) -> str | None:
+        state, action, next_state = batch.prior_states[i], int(batch.actions[i]), batch.next_states[i]
+        outcome = Outcome(terminated=bool(batch.terminated[i]), goal_reached=bool(batch.goal_reached[i]))
+        self.transitions_seen += 1
+        if self.model.learning:
+            result = self.model.update(state, action, next_state, outcome)
+            self.counts[f"update_{result.case.value}"] += 1
+            if self.freeze_after and self.transitions_seen >= self.freeze_after:
+                self.set_learning(False)
+            return None
+        event = self.detector.observe(state, action, next_state, outcome)
+        if event is None:
+            return None
+        text = self.codec.encode("novelty_event", {
+            "event_index": self.novelty_events, "env_id": self.env_id, "env_copy": i, "transition_seq": batch.seq,
+            "detected_at_step": batch.total_steps, "rules_version": self.model.version,
+            "event": _without_schema_tag(event.to_json(self.schema)),
+        })
+        self.novelty_events += 1
+        if self.relearn_on_novelty:
+            self.set_learning(True)
+        return text
+
+    # -- control and persistence -------------------------------------------------------------
+
+    def set_learning(self, learning: bool) -> str:
+        """Switch learning (True) or frozen with detection (False); save; reply with a status."""
+        if learning != self.model.learning:
+            self.model.learning = learning
+            self.detector = NoveltyDetector(self.model, n=self.detector_n)  # a fresh count on every switch
+            self.counts["learning_switches"] += 1
+        self.save_if_changed(force=True)
+        return self.status()
+
+    def status(self) -> str:
+        return self.codec.encode("rule_model_status", {
+            "learning": bool(self.model.learning), "rules_version": int(self.model.version), "num_rules": len(self.model),
+            "transitions_seen": self.transitions_seen, "novelty_events": self.novelty_events,
+        })
+
+    def rule_set(self) -> str:
+        """The rule set as a ``rule_set`` payload (dump_rules reply and rules topic)."""
+        return self.codec.encode(RULE_SET, _without_schema_tag(self.model.to_json()))
+
+    @property
+    def version(self) -> int:
+        return int(self.model.version)
+
+    def save_if_changed(self, force: bool = False) -> bool:
+        """Persist atomically if the rules (or, with ``force``, the learning switch) changed."""
+        if self.state_file is None or (not force and self.model.version == self._saved_version):
+            return False
+        self.state_file.parent.mkdir(parents=True, exist_ok=True)
+        self.model.save(self.state_file)
+        _write_atomic(_mode_file(self.state_file), json.dumps({"learning": bool(self.model.learning)}))
+        self._saved_version = self.model.version
+        self.counts["saves"] += 1
+        return True
+
+
+def _without_schema_tag(payload: dict[str, Any]) -> dict[str, Any]:
+    """The codec stamps ``"schema"`` itself (and an event inside an envelope needs none)."""
+    return {k: v for k, v in payload.items() if k != "schema"}
+
+
+def _mode_file(state_file: Path) -> Path:
+    return state_file.with_name(state_file.name + MODE_SUFFIX)
+
+
+def _read_mode(state_file: Path, default: bool) -> bool:
+    path = _mode_file(state_file)
+    return bool(json.loads(path.read_text())["learning"]) if path.exists() else default
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temp file beside ``path``, then rename over it."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
