@@ -34,7 +34,7 @@ import tempfile
 from dataclasses import dataclass
 from enum import Enum
 from functools import reduce
-from operator import and_
+from operator import and_, le
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -182,7 +182,7 @@ class RuleModel:
         self.schema = schema
         self.space = FeatureSpace.of(schema)
         self.num_actions = num_actions
-        self.learning = True
+        self._learning = True
         self.version = 0
         self._next_rule_id = 0
         self._rules: dict[int, Rule] = {}
@@ -198,6 +198,21 @@ class RuleModel:
         self._highs = schema.highs
         self._low_list: list[int] = self._lows.tolist()
         self._high_list: list[int] = self._highs.tolist()
+
+    @property
+    def learning(self) -> bool:
+        """False: frozen (deploy), ``update`` raises. Switching it back on forgets evidence.
+
+        Learning is off only between convergence and a novelty event, so turning it on starts
+        a post-novelty epoch: see :meth:`forget_evidence`.
+        """
+        return self._learning
+
+    @learning.setter
+    def learning(self, on: bool) -> None:
+        if on and not self._learning:
+            self.forget_evidence()
+        self._learning = bool(on)
 
     # -- queries -------------------------------------------------------------------------------
 
@@ -295,7 +310,7 @@ class RuleModel:
 
     def update(self, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome) -> UpdateResult:
         """Learn from one transition; returns the case taken and the explaining rule."""
-        if not self.learning:
+        if not self._learning:
             raise FrozenModelError("rule model is frozen (learning=False): set model.learning = True to update it")
         state = np.asarray(state, dtype=STATE_DTYPE)
         next_state = np.asarray(next_state, dtype=STATE_DTYPE)
@@ -487,7 +502,7 @@ class RuleModel:
 
     def _as_list(self, state: np.ndarray, what: str) -> list[int]:
         values = np.asarray(state).tolist()
-        if len(values) != len(self.space) or not all(lo <= v <= hi for v, lo, hi in zip(values, self._low_list, self._high_list)):
+        if len(values) != len(self.space) or not (all(map(le, self._low_list, values)) and all(map(le, values, self._high_list))):
             raise ValueError(f"{what} {values} is not a valid state of schema {self.schema.name!r} (expected {len(self.space)} features within {list(zip(self._low_list, self._high_list))})")
         return values
 

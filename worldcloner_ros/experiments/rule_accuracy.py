@@ -1,0 +1,168 @@
+"""Rule-learner accuracy curve (paper Figure 5 protocol) and random-policy transition streams.
+
+Protocol: train the rule model on random-policy transitions; every ``eval_every`` training
+steps, measure the mean 1-step prediction error over ``eval_steps`` fresh random-policy
+steps. A prediction is an error when no rule applies or the predicted base features or
+outcome differ from the observed ones (the paper's "1-step predictive error", as a rate).
+"""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from worldcloner_ros.envs import ENV_IDS, FeatureSchema, Outcome
+from worldcloner_ros.envs.fast import NovGridBatch
+from worldcloner_ros.world_model import NUM_ACTIONS, RuleModel
+
+#: The envs of the accuracy study: Empty (the paper's), then the three novelty envs.
+ACCURACY_ENVS = ("NovGrid-Empty-8x8-v0", "NovGrid-DoorKeyChange-8x8-v0", "NovGrid-LavaProof-8x8-v0", "NovGrid-LavaHurts-8x8-v0")
+EVAL_EVERY = 100
+EVAL_STEPS = 1000
+#: Seed offset of the evaluation streams, so they never replay the training stream.
+EVAL_SEED_OFFSET = 1_000_000
+#: Lockstep copies for the evaluation streams (speed only: each is still a random policy).
+EVAL_COPIES = 16
+
+
+@dataclass(frozen=True)
+class TransitionStream:
+    """T real transitions in time order (copies of a lockstep batch interleaved)."""
+
+    schema: FeatureSchema
+    prior_states: np.ndarray  # (T, F)
+    actions: np.ndarray  # (T,)
+    next_states: np.ndarray  # (T, F)
+    terminated: np.ndarray  # (T,)
+    goal_reached: np.ndarray  # (T,)
+    novelty: np.ndarray  # (T,) True where the step ran under post-novelty dynamics
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def outcome(self, i: int) -> Outcome:
+        return Outcome(bool(self.terminated[i]), bool(self.goal_reached[i]))
+
+    def outcomes(self) -> list[Outcome]:
+        return [Outcome(bool(t), bool(g)) for t, g in zip(self.terminated, self.goal_reached)]
+
+
+def random_transitions(env_id: str, steps: int, seed: int, num_envs: int = 1, novelty_step: int | None = None) -> TransitionStream:
+    """``steps`` transitions of a uniformly random policy on ``num_envs`` lockstep copies.
+
+    ``novelty_step`` injects the env's novelty after that many total real steps.
+    """
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env id {env_id!r}; expected one of {sorted(ENV_IDS)}")
+    if steps < 1 or num_envs < 1:
+        raise ValueError(f"steps and num_envs must be >= 1, got {steps} and {num_envs}")
+    batch = NovGridBatch(env_id, num_envs, seed=seed, novelty_step=novelty_step)
+    batch.reset()
+    rounds = -(-steps // num_envs)
+    actions = np.random.default_rng(seed).integers(0, NUM_ACTIONS, size=(rounds, num_envs))
+    prior, nxt, term, goal, novelty = [], [], [], [], []
+    for row in actions:
+        step = batch.step(row)
+        prior.append(step.prior_states)
+        nxt.append(step.next_states)
+        term.append(step.terminated)
+        goal.append(step.goal_reached)
+        novelty.append(np.full(num_envs, step.novelty_injected))
+    return TransitionStream(
+        batch.schema,
+        np.concatenate(prior)[:steps],
+        actions.reshape(-1)[:steps],
+        np.concatenate(nxt)[:steps],
+        np.concatenate(term)[:steps],
+        np.concatenate(goal)[:steps],
+        np.concatenate(novelty)[:steps],
+    )
+
+
+def prediction_errors(model: RuleModel, stream: TransitionStream) -> np.ndarray:
+    """(T,) bool: where the model's most likely prediction does not explain the transition."""
+    pred = model.predict_batch(stream.prior_states, stream.actions)
+    base = np.asarray(model.space.base)
+    same = np.all(pred.next_states[:, base] == stream.next_states[:, base], axis=1)
+    same &= (pred.terminated == stream.terminated) & (pred.goal_reached == stream.goal_reached)
+    return ~(pred.covered & same)
+
+
+@dataclass(frozen=True)
+class AccuracyCurve:
+    env_id: str
+    seed: int
+    train_steps: np.ndarray  # (K,) training steps seen at each evaluation
+    error: np.ndarray  # (K,) mean 1-step prediction error on the fresh evaluation stream
+    num_rules: np.ndarray  # (K,)
+    num_intervals: np.ndarray  # (K,)
+
+    @property
+    def steps_to_zero(self) -> int | None:
+        """First evaluation point from which the error stays 0 to the end; None if never."""
+        nonzero = np.flatnonzero(self.error > 0)
+        if len(nonzero) == 0:
+            return int(self.train_steps[0])
+        last = nonzero[-1]
+        return None if last + 1 >= len(self.error) else int(self.train_steps[last + 1])
+
+
+def accuracy_curve(env_id: str, train_steps: int, seed: int, eval_every: int = EVAL_EVERY, eval_steps: int = EVAL_STEPS) -> AccuracyCurve:
+    """Figure 5 protocol on one env: a fresh random-policy evaluation stream every time."""
+    train = random_transitions(env_id, train_steps, seed)
+    model = RuleModel(train.schema)
+    outcomes = train.outcomes()
+    points, errors, rules, intervals = [], [], [], []
+    for i in range(train_steps):
+        model.update(train.prior_states[i], int(train.actions[i]), train.next_states[i], outcomes[i])
+        if (i + 1) % eval_every == 0:
+            points.append(i + 1)
+            evaluation = random_transitions(env_id, eval_steps, seed + EVAL_SEED_OFFSET + i, num_envs=EVAL_COPIES)
+            errors.append(float(prediction_errors(model, evaluation).mean()))
+            rules.append(len(model))
+            intervals.append(model.num_intervals)
+    return AccuracyCurve(env_id, seed, np.array(points), np.array(errors), np.array(rules), np.array(intervals))
+
+
+def git_commit() -> str:
+    """The checkout's commit (recorded with every result), or "unknown" outside git."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write_csv(curves: Sequence[AccuracyCurve], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env_id", "seed", "train_steps", "error", "num_rules", "num_intervals"])
+        for c in curves:
+            for row in zip(c.train_steps, c.error, c.num_rules, c.num_intervals):
+                writer.writerow([c.env_id, c.seed, int(row[0]), f"{row[1]:.6f}", int(row[2]), int(row[3])])
+
+
+def plot_curves(curves: Sequence[AccuracyCurve], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for c in curves:
+        ax.plot(c.train_steps, c.error, label=f"{c.env_id} (seed {c.seed})")
+    ax.set_xlabel("rule learner training steps (random policy)")
+    ax.set_ylabel(f"mean 1-step prediction error ({EVAL_STEPS} fresh steps)")
+    ax.set_title("WorldCloner rule learner accuracy (paper Figure 5 protocol)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
