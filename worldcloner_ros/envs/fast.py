@@ -275,8 +275,8 @@ class NovGridBatch:
         obs = np.empty(self._obs_shape, dtype=np.uint8)
         for i, copy in enumerate(self._copies):
             copy.reset(None if seed is None else seed + i)
-            self.states[i] = copy.state
             copy.render(obs[i])
+        self.states = np.array([copy.state for copy in self._copies], dtype=STATE_DTYPE)
         return obs
 
     def step(self, actions: np.ndarray) -> BatchStep:
@@ -284,48 +284,47 @@ class NovGridBatch:
         if not self._started:
             raise RuntimeError("NovGridBatch.step() called before reset()")
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs,) or not np.issubdtype(actions.dtype, np.integer):
+        if actions.shape != (self.num_envs,) or actions.dtype.kind not in "iu":
             raise ValueError(f"actions must be an int array of shape ({self.num_envs},), got {actions.dtype} {actions.shape}")
-        bad = np.flatnonzero((actions < 0) | (actions >= NUM_ACTIONS))
-        if bad.size:
-            raise ValueError(f"action {actions[bad[0]]} out of range 0..{NUM_ACTIONS - 1} for env copy {bad[0]}")
-        n = self.num_envs
+        action_list = actions.tolist()
+        for i, action in enumerate(action_list):
+            if not 0 <= action < NUM_ACTIONS:
+                raise ValueError(f"action {action} out of range 0..{NUM_ACTIONS - 1} for env copy {i}")
         dynamics = self.dynamics
-        prior_states = self.states.copy()
-        prior_layouts = self.layouts
-        next_states = np.empty_like(prior_states)
+        prior_states, prior_layouts = self.states, self.layouts
+        n = self.num_envs
         terminal_obs = np.empty(self._obs_shape, dtype=np.uint8)
-        rewards = np.zeros(n, dtype=np.float32)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        episode_returns = np.zeros(n, dtype=np.float32)
-        episode_lengths = np.zeros(n, dtype=np.int64)
-        episode_index = np.empty(n, dtype=np.int64)
-        step_index = np.empty(n, dtype=np.int64)
-        ended = []
-        for i, (copy, action) in enumerate(zip(self._copies, actions.tolist())):
+        next_rows, counters, ended = [], [], []
+        for i, (copy, action, view) in enumerate(zip(self._copies, action_list, terminal_obs)):
             reward, term, trunc = copy.step(action, dynamics)
-            next_states[i] = copy.state
-            copy.render(terminal_obs[i])
-            rewards[i], episode_index[i], step_index[i] = reward, copy.episode_index, copy.step_count
+            next_rows.append(copy.state)
+            counters.append((copy.episode_index, copy.step_count))
+            copy.render(view)
             if term or trunc:
-                terminated[i], truncated[i] = term, trunc
-                episode_returns[i], episode_lengths[i] = copy.episode_return, copy.step_count
-                ended.append(i)
+                ended.append((i, reward, term, trunc, copy.episode_return, copy.step_count))
+        # episodes end (and rewards arrive) on few steps: fill those entries, not every copy's
+        rewards = np.zeros(n, dtype=np.float32)
+        terminated, truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        episode_returns, episode_lengths = np.zeros(n, dtype=np.float32), np.zeros(n, dtype=np.int64)
+        next_states = np.array(next_rows, dtype=STATE_DTYPE)
         obs = terminal_obs.copy()
-        self.states = next_states.copy()
-        for i in ended:
+        states = next_states.copy()
+        for i, reward, term, trunc, episode_return, length in ended:
+            rewards[i], terminated[i], truncated[i] = reward, term, trunc
+            episode_returns[i], episode_lengths[i] = episode_return, length
             copy = self._copies[i]
             copy.reset()
-            self.states[i] = copy.state
+            states[i] = copy.state
             copy.render(obs[i])
+        self.states = states
         self.total_steps += n
         self.total_episodes += len(ended)
         novelty_this_step = self.novelty_injected
         self._inject_if_due()
-        goal_reached = terminated & (rewards > 0)  # MiniGrid pays >= 0.1 at the goal and 0 elsewhere
+        index = np.array(counters, dtype=np.int64)
         return BatchStep(
-            prior_states, actions.astype(np.int64), next_states, terminated, goal_reached, truncated,
-            rewards, obs, terminal_obs, episode_returns, episode_lengths, episode_index, step_index,
-            novelty_this_step, prior_layouts,
+            prior_states, actions.astype(np.int64), next_states, terminated,
+            terminated & (rewards > 0),  # MiniGrid pays >= 0.1 at the goal and 0 elsewhere
+            truncated, rewards, obs, terminal_obs, episode_returns, episode_lengths,
+            index[:, 0], index[:, 1], novelty_this_step, prior_layouts,
         )

@@ -13,6 +13,7 @@ its view; cells outside the grid read as walls.
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Sequence
 
 import numpy as np
@@ -93,9 +94,9 @@ class ViewRenderer:
         self._pad = pad
         self._offsets = _view_offsets(size)
         index = layout.schema.state_index
-        self._agent = (index.agent_x, index.agent_y, index.agent_dir)
+        # (x, y, dir, door fields...) of a state: what its cached base view depends on
+        self._view_key = itemgetter(index.agent_x, index.agent_y, index.agent_dir, *(i for d in index.doors for i in (d.x, d.y, d.state)))
         self._doors = tuple((d.x, d.y, d.state, COLOR_TO_IDX[d.slot.color]) for d in index.doors)
-        self._door_fields = tuple(i for d in index.doors for i in (d.x, d.y, d.state))
         self._carrying = index.carrying
         self._keys = tuple((k.x, k.y, k.carry_code, (KEY, COLOR_TO_IDX[k.slot.color], 0)) for k in index.keys)
         self._views: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
@@ -137,13 +138,10 @@ class ViewRenderer:
 
     def render_list(self, s: Sequence[int], out: np.ndarray | None = None) -> np.ndarray:
         """Render state ``s`` (a list of ints in schema order) into ``out`` (V, V, 3) uint8."""
-        ix, iy, idir = self._agent
-        x, y, d = s[ix], s[iy], s[idir]
-        doors = tuple(s[i] for i in self._door_fields)
-        key = (x, y, d) + doors
+        key = self._view_key(s)
         entry = self._views.get(key)
         if entry is None:
-            entry = self._views[key] = self._base_view(x, y, d, doors)
+            entry = self._views[key] = self._base_view(key[0], key[1], key[2], key[3:])
         image, visible = entry
         if out is None:
             out = image.copy()
@@ -151,6 +149,7 @@ class ViewRenderer:
             out[...] = image
         if self._keys:
             carried = s[self._carrying]
+            x, y, d = key[0], key[1], key[2]
             fx, fy = self._ahead[d]
             last = self.size - 1
             half = self.size // 2

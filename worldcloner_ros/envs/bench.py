@@ -1,0 +1,121 @@
+"""Env step-rate benchmark: the minigrid reference vs the fast symbolic path, in one process.
+
+Every path steps the same env with uniformly random actions (drawn up front from one seeded
+generator) and auto-resets finished episodes; a "step" always includes producing the 7x7x3
+observation. Run through ``scripts/bench_env`` (``--help`` explains the options).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from worldcloner_ros.envs.fast import NUM_ACTIONS, FastCopy, NovGridBatch
+from worldcloner_ros.envs.novgrid import ENV_IDS
+
+DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"
+DEFAULT_STEPS = 20_000
+DEFAULT_COPIES = (1, 8, 32)
+DEFAULT_REPEATS = 3
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    """Steps per second (env steps summed over copies) of one stepping path."""
+
+    path: str
+    steps: int
+    seconds: float
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / self.seconds
+
+
+def _actions(seed: int, count: int) -> list[int]:
+    return np.random.default_rng(seed).integers(0, NUM_ACTIONS, size=count).tolist()
+
+
+def bench_reference(env_id: str, steps: int, seed: int) -> BenchResult:
+    """MiniGrid's own ``step()`` (dynamics + ``gen_obs``) on one env."""
+    env = ENV_IDS[env_id]()
+    env.reset(seed=seed)
+    actions = _actions(seed, steps)
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return BenchResult("minigrid reference", steps, time.perf_counter() - start)
+
+
+def bench_fast_copy(env_id: str, steps: int, seed: int) -> BenchResult:
+    """The per-copy fast path: symbolic step + renderer into a preallocated view."""
+    copy = FastCopy(ENV_IDS[env_id]())
+    copy.reset(seed=seed)
+    dynamics = copy.env.dynamics
+    view = np.empty((copy.layout.agent_view_size,) * 2 + (3,), dtype=np.uint8)
+    actions = _actions(seed, steps)
+    start = time.perf_counter()
+    for action in actions:
+        _, terminated, truncated = copy.step(action, dynamics)
+        copy.render(view)
+        if terminated or truncated:
+            copy.reset()
+    return BenchResult("fast copy", steps, time.perf_counter() - start)
+
+
+def bench_batch(env_id: str, num_envs: int, steps: int, seed: int) -> BenchResult:
+    """``NovGridBatch.step`` with ``num_envs`` copies (full BatchStep, auto-reset)."""
+    batch = NovGridBatch(env_id, num_envs, seed=seed)
+    batch.reset()
+    rounds = max(1, steps // num_envs)
+    actions = np.random.default_rng(seed).integers(0, NUM_ACTIONS, size=(rounds, num_envs))
+    start = time.perf_counter()
+    for row in actions:
+        batch.step(row)
+    return BenchResult(f"NovGridBatch x{num_envs}", rounds * num_envs, time.perf_counter() - start)
+
+
+def run(env_id: str, steps: int, seed: int, copies: Sequence[int], repeats: int = 1) -> list[BenchResult]:
+    """Every path, ``repeats`` rounds interleaved, keeping each path's fastest round.
+
+    Interleaving and best-of keep the ratios fair on a machine shared with other work. The
+    first result is the reference the ratios are taken against.
+    """
+    paths = [lambda: bench_reference(env_id, steps, seed), lambda: bench_fast_copy(env_id, steps, seed)]
+    paths += [lambda n=n: bench_batch(env_id, n, steps, seed) for n in copies]
+    rounds = [[path() for path in paths] for _ in range(repeats)]
+    return [min(results, key=lambda r: r.seconds / r.steps) for results in zip(*rounds)]
+
+
+def format_results(env_id: str, results: Sequence[BenchResult]) -> str:
+    """A plain-text table: path, steps, steps/s, ratio to the reference."""
+    reference = results[0].steps_per_s
+    lines = [f"{env_id}: random actions, observation included, auto-reset; best of the rounds", f"{'path':<22} {'steps':>8} {'steps/s':>10} {'x ref':>7}"]
+    lines += [f"{r.path:<22} {r.steps:>8} {r.steps_per_s:>10,.0f} {r.steps_per_s / reference:>7.1f}" for r in results]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="scripts/bench_env",
+        description="Step rate of the minigrid reference env vs the fast symbolic path (FastCopy, NovGridBatch), in one process.",
+    )
+    parser.add_argument("--env", default=DEFAULT_ENV, choices=sorted(ENV_IDS), help="gymnasium id to step (default %(default)s)")
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="env steps per path (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for layouts and random actions (default %(default)s)")
+    parser.add_argument("--copies", type=int, nargs="+", default=list(DEFAULT_COPIES), help="NovGridBatch sizes to time (default 1 8 32)")
+    parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS, help="interleaved rounds; each path's best is kept (default %(default)s)")
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.repeats < 1 or any(n < 1 for n in args.copies):
+        parser.error(f"--steps, --repeats and --copies must be positive, got {args.steps}, {args.repeats}, {args.copies}")
+    print(format_results(args.env, run(args.env, args.steps, args.seed, args.copies, args.repeats)))
+
+
+if __name__ == "__main__":
+    main()
