@@ -77,24 +77,6 @@ def test_split_examples_from_the_design() -> None:
     assert box.split_axis() == space.schema.index("agent_y")  # first of the widest (8 values, unconstrained)
 
 
-@settings(max_examples=200, derandomize=True)
-@given(intervals(), intervals(), st.sampled_from(ALL_STATES))
-def test_avoiding_keeps_what_must_stay_and_clears_the_obstacle(box: Interval, obstacle: Interval, state: list[int]) -> None:
-    point = Interval.point(SPACE, state)
-    hull = box.hull(point)
-    keep = [a | b for a, b in zip(box.masks, point.masks)]
-    cut = hull.avoiding(obstacle, keep)
-    separable = any(
-        (not SPACE.ordinal[d] and not keep[d] & obstacle.masks[d])
-        or (SPACE.ordinal[d] and (max(Interval(SPACE, keep).values(d)) < min(obstacle.values(d)) or min(Interval(SPACE, keep).values(d)) > max(obstacle.values(d))))
-        for d in range(3)
-    )
-    assert (cut is not None) == separable
-    if cut is not None:
-        assert not cut.overlaps(obstacle)
-        assert cut.contains(state) and members(box) <= members(cut) <= members(hull)
-
-
 def test_json_is_readable_and_round_trips() -> None:
     space = FeatureSpace.of(doorkey_schema())
     box = Interval.from_json(space, {"agent_x": {"min": 3, "max": 3}, "carrying": ["yellow key"], "door_state": ["locked"]})

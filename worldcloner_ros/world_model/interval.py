@@ -163,35 +163,6 @@ class Interval:
             parts = [mask & ~(1 << bit)]
         return [self._with(axis, part) for part in parts if part]
 
-    def avoiding(self, obstacle: "Interval", keep: Sequence[int]) -> "Interval | None":
-        """Shrink along one axis so as not to overlap ``obstacle`` while still holding ``keep``.
-
-        ``keep`` is a per-feature mask of what must stay covered (the relaxed AABI and the new
-        state). Of the axes where ``keep`` lies wholly on one side of the obstacle, the one that
-        keeps the largest volume is cut; None when no axis separates them.
-        """
-        best: tuple[int, int, int] | None = None  # (volume, axis, new mask)
-        widths = self.widths
-        for axis, (mask, ob, kp) in enumerate(zip(self.masks, obstacle.masks, keep)):
-            if self.space.ordinal[axis]:
-                if high_bit(kp) < low_bit(ob):
-                    new = mask & ((1 << low_bit(ob)) - 1)
-                elif low_bit(kp) > high_bit(ob):
-                    new = mask & ~((1 << (high_bit(ob) + 1)) - 1)
-                else:
-                    continue
-            elif kp & ob:
-                continue
-            else:
-                new = mask & ~ob
-            volume = new.bit_count()
-            for other_axis, w in enumerate(widths):
-                if other_axis != axis:
-                    volume *= w
-            if best is None or volume > best[0]:
-                best = (volume, axis, new)
-        return None if best is None else self._with(best[1], best[2])
-
     def _with(self, axis: int, mask: int) -> "Interval":
         masks = list(self.masks)
         masks[axis] = mask

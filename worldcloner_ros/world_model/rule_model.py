@@ -6,8 +6,7 @@ named method below:
 * ``_no_change``: a rule of action ``a`` whose AABI holds ``s`` has the observed effect;
 * ``_relax``: no AABI holds ``s``, a rule with the observed effect is relaxed (its AABI
   expanded to ``s``); the expansion is re-checked against the other rules of ``a`` with the
-  interval separating-axis test and, on collision, cut back along a separating axis instead of
-  merging the rules;
+  interval separating-axis test and refused on collision (rules are never merged);
 * ``_resolve_collision``: an AABI holds ``s`` but its rule has another effect; the AABI is
   split by cutting ``s``'s value out of its widest axis (empty splits discarded), and ``s`` is
   re-handled by relaxation or creation;
@@ -362,10 +361,12 @@ class RuleModel:
     def _relax(self, s: list[int], action: int, effect: Effect) -> UpdateResult | None:
         """Case 3: expand the AABI of a rule with this effect that grows least to hold s.
 
-        The expanded AABI is re-checked against every other AABI of the action; a collision
-        is resolved by cutting the expansion back along a separating axis (never by merging
-        rules). Same-rule AABIs the expansion swallows are absorbed. None if no rule with the
-        effect can take s without covering another rule's AABI.
+        The expanded AABI (I*min = min(s, Imin), I*max = max(s, Imax)) is re-checked against
+        every other rule of the action with the interval separating-axis test; on a collision
+        the rules are not merged: that expansion is refused and the next candidate tried
+        (s lies outside the other rule's AABI, so there is nothing of it to split). Same-rule
+        AABIs the expansion touches are merged into it. None if no rule with the effect can
+        take s without covering another rule's AABI.
         """
         index = self._index[action]
         point = Interval.point(self.space, s)
@@ -377,7 +378,7 @@ class RuleModel:
                     candidates.append((hull.volume - box.interval.volume, len(candidates), box, hull))
         candidates.sort(key=lambda c: (c[0], c[1]))
         for _, _, box, hull in candidates:
-            relaxed = self._cut_back(index, box, point, hull)
+            relaxed = self._collision_free_hull(index, box, hull)
             if relaxed is None:
                 continue
             interval, absorbed = relaxed
@@ -393,26 +394,18 @@ class RuleModel:
             return UpdateResult(UpdateCase.RELAXATION, rule.id)
         return None
 
-    def _cut_back(self, index: _ActionIndex, box: PreconditionBox, point: Interval, hull: Interval) -> tuple[Interval, list[PreconditionBox]] | None:
-        """The relaxed AABI after collision checks, and the same-rule AABIs it absorbs."""
-        keep = [a | b for a, b in zip(box.interval.masks, point.masks)]
-        others = [other for other in index.overlapping(hull) if other is not box]
-        for other in others:
-            if other.rule is not box.rule and hull.overlaps(other.interval):
-                hull = hull.avoiding(other.interval, keep)
-                if hull is None:
-                    return None
-        same = [other for other in others if other.rule is box.rule]
-        partial = True
-        while partial:
-            partial = False
-            for other in same:
-                if hull.overlaps(other.interval) and not other.interval.issubset(hull):
-                    hull = hull.avoiding(other.interval, keep)
-                    if hull is None:
-                        return None
-                    partial = True
-        return hull, [other for other in same if other.interval.issubset(hull)]
+    @staticmethod
+    def _collision_free_hull(index: _ActionIndex, box: PreconditionBox, hull: Interval) -> tuple[Interval, list[PreconditionBox]] | None:
+        """``hull`` grown over the same-rule AABIs it touches, and those AABIs; None on collision."""
+        while True:
+            touched = [other for other in index.overlapping(hull) if other is not box]
+            if any(other.rule is not box.rule for other in touched):
+                return None
+            partial = [other for other in touched if not other.interval.issubset(hull)]
+            if not partial:
+                return hull, touched
+            for other in partial:
+                hull = hull.hull(other.interval)
 
     def _resolve_collision(self, box: PreconditionBox, s: list[int], action: int, effect: Effect) -> UpdateResult:
         """Case 4: s lies in an AABI whose rule has another effect.

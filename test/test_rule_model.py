@@ -1,0 +1,211 @@
+"""RuleModel: Algorithm 1's four cases on the paper's examples, effect distributions, JSON."""
+
+import json
+
+import numpy as np
+import pytest
+
+from worldcloner_ros.envs import Feature, FeatureKind, FeatureSchema, Outcome, doorkey_schema
+from worldcloner_ros.envs.features import DIRECTIONS
+from worldcloner_ros.experiments.rule_accuracy import random_transitions
+from worldcloner_ros.world_model import UNCHANGED, FrozenModelError, RuleModel, UpdateCase
+
+TOGGLE, FORWARD, LEFT = 5, 2, 0
+NOTHING = Outcome()
+DOORKEY = doorkey_schema()
+#: The paper's figures' world: agent pose only (no front-cell features), so a wall is a
+#: state whose forward effect differs inside one AABI.
+POSE = FeatureSchema("pose", (
+    Feature("agent_x", FeatureKind.ORDINAL, 0, 9),
+    Feature("agent_y", FeatureKind.ORDINAL, 0, 9),
+    Feature("agent_dir", FeatureKind.CATEGORICAL, values=DIRECTIONS),
+))
+
+
+def doorkey_state(**changes: object) -> np.ndarray:
+    """Agent at (3,5) facing the locked yellow door at (4,5), carrying the yellow key."""
+    values = {
+        "agent_x": 3, "agent_y": 5, "agent_dir": "right", "carrying": "yellow key",
+        "yellow_key_x": 3, "yellow_key_y": 5, "blue_key_x": 1, "blue_key_y": 2,
+        "door_x": 4, "door_y": 5, "door_state": "locked",
+        "front_type": "door", "front_color": "yellow", "front_state": "locked",
+    }
+    return DOORKEY.make_state(values | changes)
+
+
+def pose(x: int, y: int, direction: str = "right") -> np.ndarray:
+    return POSE.make_state({"agent_x": x, "agent_y": y, "agent_dir": direction})
+
+
+def test_creation_makes_a_readable_point_rule() -> None:
+    """Paper Figure 3: unlocking the door with the yellow key."""
+    model = RuleModel(DOORKEY)
+    s = doorkey_state()
+    result = model.update(s, TOGGLE, doorkey_state(door_state="open", front_state="open"), NOTHING)
+    assert result.case is UpdateCase.CREATION and len(model) == 1
+    (rule,) = model.rules
+    assert rule.precondition[0].is_point
+    data = model.to_json()["rules"][0]
+    assert data["action"] == "toggle"
+    assert data["precondition"][0]["interval"]["carrying"] == ["yellow key"]
+    assert data["effects"][0]["changes"] == {"door_state": {"set": "open"}}
+    prediction = model.predict(s, TOGGLE)
+    assert prediction.rule_id == rule.id and prediction.probability == 1.0
+    assert DOORKEY.state_to_json(prediction.next_state)["door_state"] == "open"
+    assert DOORKEY.state_to_json(prediction.next_state)["front_state"] == "locked"  # derived: copied, never predicted
+    assert model.predict(s, FORWARD) is None
+
+
+def test_relaxation_expands_the_interval() -> None:
+    """Paper Figure 4: forward moves the agent; a new location relaxes the AABI."""
+    model = RuleModel(POSE)
+    assert model.update(pose(1, 1), FORWARD, pose(2, 1), NOTHING).case is UpdateCase.CREATION
+    assert model.update(pose(5, 2), FORWARD, pose(6, 2), NOTHING).case is UpdateCase.RELAXATION
+    result = model.update(pose(3, 4), FORWARD, pose(4, 4), NOTHING)
+    assert result.case is UpdateCase.RELAXATION and len(model) == 1
+    assert model.rules[0].precondition[0].to_json() == {"agent_x": {"min": 1, "max": 5}, "agent_y": {"min": 1, "max": 4}, "agent_dir": ["right"]}
+    assert np.array_equal(model.predict(pose(2, 3), FORWARD).next_state, pose(3, 3))  # generalised
+    assert model.update(pose(2, 2), FORWARD, pose(3, 2), NOTHING).case is UpdateCase.NO_CHANGE
+    assert model.rules[0].counts[next(iter(model.rules[0].counts))] == 4
+
+
+def test_collision_resolution_splits_and_creates() -> None:
+    """Paper Figure 5: the agent hits a wall inside the forward rule's AABI."""
+    model = RuleModel(POSE)
+    for start in ((1, 1), (8, 8), (3, 2)):
+        model.update(pose(*start), FORWARD, pose(start[0] + 1, start[1]), NOTHING)
+    (move,) = model.rules
+    assert move.precondition[0].to_json()["agent_x"] == {"min": 1, "max": 8}
+    result = model.update(pose(3, 5), FORWARD, pose(3, 5), NOTHING)
+    assert result.case is UpdateCase.COLLISION_RESOLUTION
+    blocked = model.rule(result.rule_id)
+    assert blocked is not move and blocked.precondition[0].is_point
+    # split along the first widest axis (agent_x, 8 values) with 3 cut out: [1, 2] and [4, 8]
+    assert sorted(i.to_json()["agent_x"]["min"] for i in move.precondition) == [1, 4]
+    assert [i.to_json()["agent_x"] for i in move.precondition if i.to_json()["agent_x"]["min"] == 4] == [{"min": 4, "max": 8}]
+    assert np.array_equal(model.predict(pose(3, 5), FORWARD).next_state, pose(3, 5))  # guaranteed improvement
+    assert np.array_equal(model.predict(pose(6, 6), FORWARD).next_state, pose(7, 6))  # the rest still moves
+    assert model.predict(pose(3, 7), FORWARD) is None  # the cut-out slab is not covered until seen again
+
+
+def test_relaxation_that_would_cover_another_rule_is_refused() -> None:
+    model = RuleModel(POSE)
+    model.update(pose(3, 5), FORWARD, pose(3, 5), NOTHING)  # blocked at (3, 5)
+    model.update(pose(1, 5), FORWARD, pose(2, 5), NOTHING)
+    result = model.update(pose(4, 5), FORWARD, pose(5, 5), NOTHING)  # the hull would swallow (3, 5)
+    assert result.case is UpdateCase.CREATION and len(model) == 2
+    moving = model.rule(result.rule_id)
+    assert len(moving.boxes) == 2 and moving.covers(pose(1, 5)) and moving.covers(pose(4, 5)) and not moving.covers(pose(3, 5))
+    assert np.array_equal(model.predict(pose(3, 5), FORWARD).next_state, pose(3, 5))
+    # a state the AABI can reach without touching (3, 5) relaxes the nearest AABI
+    assert model.update(pose(5, 2), FORWARD, pose(6, 2), NOTHING).case is UpdateCase.RELAXATION
+    assert moving.covers(pose(4, 3)) and not moving.covers(pose(3, 5))
+
+
+def test_sticky_door_is_an_effect_distribution() -> None:
+    """A door that opens with probability 0.3: one stochastic rule with counted effects."""
+    p_open, trials = 0.3, 600
+    rng = np.random.default_rng(7)
+    model = RuleModel(DOORKEY)
+    s = doorkey_state()
+    opened = doorkey_state(door_state="open", front_state="open")
+    for _ in range(trials):
+        model.update(s, TOGGLE, opened if rng.random() < p_open else s, NOTHING)
+        model.update(s, LEFT, doorkey_state(agent_dir="up", front_type="empty", front_color="none", front_state="none"), NOTHING)
+    toggle = model.covering_rule(s, TOGGLE)
+    assert toggle.is_stochastic and len(model) == 2
+    door = list(model.space.base).index(DOORKEY.index("door_state"))
+    p_model = sum(p for e, p in toggle.effects() if e.changes[door] != UNCHANGED)
+    assert abs(p_model - p_open) < 0.06
+    assert np.array_equal(model.predict(s, TOGGLE).next_state, s)  # the most likely effect: stays locked
+    draws = [model.sample(s, TOGGLE, rng).next_state[DOORKEY.index("door_state")] for _ in range(2000)]
+    assert abs(np.mean(np.array(draws) == DOORKEY.feature("door_state").code("open")) - p_model) < 0.04
+
+
+def test_resumed_learning_replaces_an_effect_instead_of_averaging() -> None:
+    """After a novelty (learning off, then on) a changed point is not taken for stochasticity."""
+    model = RuleModel(DOORKEY)
+    s = doorkey_state()
+    model.update(s, TOGGLE, doorkey_state(door_state="open", front_state="open"), NOTHING)
+    model.learning = False
+    with pytest.raises(FrozenModelError, match="frozen"):
+        model.update(s, TOGGLE, s, NOTHING)
+    model.learning = True
+    assert model.update(s, TOGGLE, s, NOTHING).case is UpdateCase.COLLISION_RESOLUTION
+    rule = model.covering_rule(s, TOGGLE)
+    assert not rule.is_stochastic and np.array_equal(model.predict(s, TOGGLE).next_state, s)
+
+
+def test_frozen_model_never_changes() -> None:
+    stream = random_transitions("NovGrid-Empty-8x8-v0", 300, seed=1)
+    model = RuleModel(stream.schema)
+    model.update_batch(stream.prior_states, stream.actions, stream.next_states, stream.terminated, stream.goal_reached)
+    before, version = model.to_json(), model.version
+    model.learning = False
+    with pytest.raises(FrozenModelError):
+        model.update(stream.prior_states[0], 2, stream.prior_states[0], NOTHING)
+    assert model.to_json() == before and model.version == version
+
+
+def test_predict_batch_agrees_with_predict_on_a_real_stream() -> None:
+    stream = random_transitions("NovGrid-DoorKeyChange-8x8-v0", 3000, seed=3)
+    model = RuleModel(stream.schema)
+    model.update_batch(stream.prior_states[:800], stream.actions[:800], stream.next_states[:800], stream.terminated[:800], stream.goal_reached[:800])
+    batch = model.predict_batch(stream.prior_states, stream.actions)
+    assert 0 < batch.covered.mean() < 1  # some rows uncovered: the fallback path is exercised
+    for i in range(len(stream)):
+        single = model.predict(stream.prior_states[i], int(stream.actions[i]))
+        assert batch.covered[i] == (single is not None)
+        if single is None:
+            assert np.array_equal(batch.next_states[i], stream.prior_states[i]) and batch.rule_ids[i] == -1
+        else:
+            assert np.array_equal(batch.next_states[i], single.next_state) and batch.rule_ids[i] == single.rule_id
+            assert (batch.terminated[i], batch.goal_reached[i]) == (single.outcome.terminated, single.outcome.goal_reached)
+
+
+def test_json_round_trip_is_loss_free(tmp_path) -> None:
+    stream = random_transitions("NovGrid-DoorKeyChange-8x8-v0", 2000, seed=4)
+    model = RuleModel(stream.schema)
+    model.update_batch(stream.prior_states, stream.actions, stream.next_states, stream.terminated, stream.goal_reached)
+    data = model.to_json()
+    assert data["schema"] == "rule_set/1"
+    json.dumps(data)  # plain JSON types only
+    path = tmp_path / "rules" / "rules.json"
+    model.save(path)
+    assert [p.name for p in path.parent.iterdir()] == ["rules.json"]  # no temp file left behind
+    loaded = RuleModel.load(path)
+    assert loaded.to_json() == data and loaded.version == model.version
+    a, b = model.predict_batch(stream.prior_states, stream.actions), loaded.predict_batch(stream.prior_states, stream.actions)
+    assert np.array_equal(a.next_states, b.next_states) and np.array_equal(a.rule_ids, b.rule_ids)
+    # learning goes on identically after the round trip
+    more = random_transitions("NovGrid-DoorKeyChange-8x8-v0", 500, seed=5)
+    for m in (model, loaded):
+        m.update_batch(more.prior_states, more.actions, more.next_states, more.terminated, more.goal_reached)
+    assert loaded.to_json() == model.to_json()
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda d: d.update(schema="rule_set/2"), "schema"),
+    (lambda d: d["rules"][0].update(action="jump"), "rules/0/action"),
+    (lambda d: d["rules"][0]["effects"][0].update(count=0), "rules/0/effects/0/count"),
+    (lambda d: d["rules"][0]["precondition"][0]["interval"].update(carrying=["green key"]), "unknown value 'green key'"),
+    (lambda d: d["rules"][1].update(precondition=d["rules"][0]["precondition"], action=d["rules"][0]["action"]), "overlaps"),
+])
+def test_invalid_rule_sets_are_rejected_clearly(mutate, message: str) -> None:
+    model = RuleModel(DOORKEY)
+    model.update(doorkey_state(), TOGGLE, doorkey_state(door_state="open", front_state="open"), NOTHING)
+    model.update(doorkey_state(), LEFT, doorkey_state(agent_dir="up"), NOTHING)
+    data = json.loads(json.dumps(model.to_json()))
+    mutate(data)
+    with pytest.raises(ValueError, match=message):
+        RuleModel.from_json(data)
+
+
+def test_bad_inputs_are_named() -> None:
+    model = RuleModel(DOORKEY)
+    with pytest.raises(ValueError, match="action 9 out of range 0..6"):
+        model.update(doorkey_state(), 9, doorkey_state(), NOTHING)
+    with pytest.raises(ValueError, match="not a valid state"):
+        model.predict(np.zeros(3, dtype=np.int32), 0)
+    with pytest.raises(ValueError, match="predict_batch: states must be"):
+        model.predict_batch(np.zeros((2, 3), dtype=np.int32), np.zeros(2, dtype=int))
