@@ -1,0 +1,106 @@
+"""NoveltyDetector: both triggers, sensitivity n, event contents, never touches the rules."""
+
+import numpy as np
+import pytest
+
+from worldcloner_ros.envs import Feature, FeatureKind, FeatureSchema, Outcome
+from worldcloner_ros.envs.features import DIRECTIONS
+from worldcloner_ros.experiments.rule_accuracy import random_transitions
+from worldcloner_ros.world_model import NoveltyDetector, NoveltyTrigger, RuleModel
+
+FORWARD, LEFT = 2, 0
+NOTHING = Outcome()
+POSE = FeatureSchema("pose", (
+    Feature("agent_x", FeatureKind.ORDINAL, 0, 9),
+    Feature("agent_y", FeatureKind.ORDINAL, 0, 9),
+    Feature("agent_dir", FeatureKind.CATEGORICAL, values=DIRECTIONS),
+))
+
+
+def pose(x: int, y: int, direction: str = "right") -> np.ndarray:
+    return POSE.make_state({"agent_x": x, "agent_y": y, "agent_dir": direction})
+
+
+def frozen_forward_model() -> RuleModel:
+    """Forward moves right anywhere in [1, 8] x [1, 8]; turning left is known at (1, 1)."""
+    model = RuleModel(POSE)
+    for x, y in ((1, 1), (8, 8)):
+        model.update(pose(x, y), FORWARD, pose(x + 1, y), NOTHING)
+    model.update(pose(1, 1), LEFT, pose(1, 1, "up"), NOTHING)
+    model.learning = False
+    return model
+
+
+def test_same_rule_violated_n_consecutive_times() -> None:
+    model = frozen_forward_model()
+    detector = NoveltyDetector(model)  # n = 2
+    assert detector.observe(pose(2, 2), FORWARD, pose(2, 2), NOTHING) is None  # first violation
+    assert detector.observe(pose(3, 3), FORWARD, pose(4, 3), NOTHING) is None  # rule holds: streak reset
+    assert detector.observe(pose(4, 4), FORWARD, pose(4, 4), NOTHING) is None
+    event = detector.observe(pose(5, 5), FORWARD, pose(5, 5), Outcome(terminated=True))
+    assert event is not None and event.trigger is NoveltyTrigger.RULE_VIOLATION
+    assert event.rule_id == model.covering_rule(pose(5, 5), FORWARD).id and event.action == FORWARD
+    assert np.array_equal(event.predicted, pose(6, 5)) and np.array_equal(event.observed, pose(5, 5))
+    assert event.differing_features == ("agent_x", "terminated")
+    data = event.to_json(POSE)
+    assert data["trigger"] == "rule_violation" and data["action"] == "forward"
+    assert data["predicted"] == {"agent_x": 6, "agent_y": 5, "agent_dir": "right"}
+    assert data["differing_features"] == ["agent_x", "terminated"]
+
+
+def test_same_state_failing_more_than_n_consecutive_visits() -> None:
+    model = frozen_forward_model()
+    detector = NoveltyDetector(model, n=3)
+    unknown = pose(0, 0, "down")  # no rule covers it: every visit is a failed prediction
+    for _ in range(3):
+        assert detector.observe(unknown, FORWARD, pose(0, 1, "down"), NOTHING) is None
+    event = detector.observe(unknown, FORWARD, pose(0, 1, "down"), NOTHING)
+    assert event.trigger is NoveltyTrigger.STATE_FAILURE and event.rule_id is None and event.predicted is None
+    assert event.to_json(POSE)["predicted"] is None
+
+
+def test_a_successful_visit_resets_the_state_count() -> None:
+    model = frozen_forward_model()
+    detector = NoveltyDetector(model, n=2)
+    s = pose(1, 1)
+    assert detector.observe(s, LEFT, pose(1, 1, "down"), NOTHING) is None
+    assert detector.observe(s, LEFT, pose(1, 1, "down"), NOTHING).trigger is NoveltyTrigger.RULE_VIOLATION
+    detector.observe(s, LEFT, pose(1, 1, "down"), NOTHING)
+    assert detector.observe(s, LEFT, pose(1, 1, "up"), NOTHING) is None  # success resets both streaks
+    assert detector.observe(s, LEFT, pose(1, 1, "down"), NOTHING) is None
+
+
+def test_detector_never_changes_the_rules() -> None:
+    model = frozen_forward_model()
+    before, version = model.to_json(), model.version
+    detector = NoveltyDetector(model)
+    for x in range(1, 9):
+        detector.observe(pose(x, 2), FORWARD, pose(x, 2), NOTHING)
+        detector.observe(pose(0, x), LEFT, pose(0, x), NOTHING)
+    assert model.to_json() == before and model.version == version
+
+
+@pytest.mark.parametrize("n", [0, -1, 1.5, True])
+def test_bad_n_is_refused(n: object) -> None:
+    with pytest.raises(ValueError, match="n must be an int >= 1"):
+        NoveltyDetector(frozen_forward_model(), n=n)
+
+
+def test_lava_proof_novelty_is_detected_and_characterised() -> None:
+    """A model learned pre-novelty stays silent pre-novelty and names the change after it."""
+    env_id = "NovGrid-LavaProof-8x8-v0"
+    train = random_transitions(env_id, 4000, seed=11)
+    model = RuleModel(train.schema)
+    model.update_batch(train.prior_states, train.actions, train.next_states, train.terminated, train.goal_reached)
+    model.learning = False
+    deploy = random_transitions(env_id, 6000, seed=12, novelty_step=3000)
+    detector = NoveltyDetector(model)
+    events = []
+    for i, outcome in enumerate(deploy.outcomes()):
+        event = detector.observe(deploy.prior_states[i], int(deploy.actions[i]), deploy.next_states[i], outcome)
+        if event is not None:
+            events.append((i, event))
+    assert events, "the harmless lava was never detected"
+    first_step, first = events[0]
+    assert deploy.novelty[first_step], "false detection before the novelty"
+    assert "terminated" in first.differing_features and first.predicted_outcome.terminated and not first.observed_outcome.terminated
