@@ -11,6 +11,7 @@ from minigrid.core.actions import Actions
 
 from worldcloner_ros.envs import ENV_IDS, extract_state, minigrid_reward, render_observation
 from worldcloner_ros.envs.fast import FastCopy, NovGridBatch
+from worldcloner_ros.envs.novgrid import SINGLE_COLUMN_SPLIT
 
 DOORKEY = "NovGrid-DoorKeyChange-8x8-v0"
 LAVA_PROOF = "NovGrid-LavaProof-8x8-v0"
@@ -21,9 +22,10 @@ NUM_ACTIONS = len(Actions)
 #: Actions a DoorKey plan may use (no drop: keeps the BFS small; no done: it does nothing).
 PLAN_ACTIONS = (Actions.left, Actions.right, Actions.forward, Actions.pickup, Actions.toggle)
 RANDOM_STEPS = 1_500
+ONE_COLUMN_SEEDS = 12
 
 
-def bfs_plan(env_id: str, seed: int, injected: bool) -> list[int] | None:
+def bfs_plan(env_id: str, seed: int, injected: bool, actions: tuple[int, ...] = PLAN_ACTIONS) -> list[int] | None:
     """Shortest action sequence to the goal from the episode ``seed`` starts, on FastCopy."""
     copy = FastCopy(ENV_IDS[env_id]())
     copy.reset(seed=seed)
@@ -33,7 +35,7 @@ def bfs_plan(env_id: str, seed: int, injected: bool) -> list[int] | None:
     queue = deque([start])
     while queue:
         state = queue.popleft()
-        for action in PLAN_ACTIONS:
+        for action in actions:
             copy.load_state(list(state))
             copy.step_count = 0
             reward, terminated, _ = copy.step(int(action), dynamics)
@@ -241,3 +243,20 @@ def test_bad_construction_is_rejected() -> None:
         NovGridBatch(DOORKEY, 0)
     with pytest.raises(RuntimeError, match="before reset"):
         NovGridBatch(DOORKEY, 1).step(np.array([0]))
+
+
+def test_one_column_doorkey_layouts_are_solvable_in_both_phases() -> None:
+    """Keys cannot pass each other in a one-column room; every such layout must still be solvable."""
+    copy = FastCopy(ENV_IDS[DOORKEY]())
+    door_x, door_y = copy.schema.index("door_x"), copy.schema.index("door_y")
+    one_column = []
+    for seed in range(300):
+        copy.reset(seed=seed)
+        if copy.state[door_x] == SINGLE_COLUMN_SPLIT:
+            assert copy.state[door_y] != 1
+            one_column.append(seed)
+    assert len(one_column) >= ONE_COLUMN_SEEDS
+    with_drop = (*PLAN_ACTIONS, Actions.drop)
+    for seed in one_column[:ONE_COLUMN_SEEDS]:
+        for injected in (False, True):
+            assert bfs_plan(DOORKEY, seed, injected, with_drop) is not None, (seed, injected)

@@ -44,6 +44,10 @@ LAVA_MAZE_ROWS: tuple[str, ...] = (
 )
 
 
+#: DoorKey's split-wall column that leaves a one-cell-wide left room.
+SINGLE_COLUMN_SPLIT = 2
+
+
 def max_steps_for(size: int) -> int:
     """MiniGrid step limit the paper uses for a ``size`` x ``size`` grid."""
     return MAX_STEPS_PER_CELL * size**2
@@ -159,6 +163,8 @@ class DoorKeyChangeEnv(NovGridEnv):
     """DoorKey with a yellow and a blue key and one locked yellow door (delta novelty).
 
     Pre-novelty only the yellow key unlocks the door, post-novelty only the blue one.
+    Unlike DoorKey, a one-column left room never has the door in its top row (see
+    ``_gen_grid``): with two keys that layout is unsolvable in one of the phases.
     """
 
     POST_NOVELTY = Dynamics(door_key_color="blue")
@@ -176,6 +182,10 @@ class DoorKeyChangeEnv(NovGridEnv):
         self.grid.vert_wall(split_x, 0)
         self.place_agent(size=(split_x, height))
         door_y = self._rand_int(1, height - 2)
+        while split_x == SINGLE_COLUMN_SPLIT and door_y == 1:
+            # a one-column room with the door at its far end: keys cannot pass each other
+            # there, so whichever key lies nearer the end would block the other in one phase
+            door_y = self._rand_int(1, height - 2)
         self.put_obj(NoveltyDoor("yellow", is_locked=True), split_x, door_y)
         self.place_obj(obj=Key("yellow"), top=(0, 0), size=(split_x, height))
         self.place_obj(obj=Key("blue"), top=(0, 0), size=(split_x, height))
