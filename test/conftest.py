@@ -90,6 +90,12 @@ def _param_text(value: Any) -> str:
     return str(value)
 
 
+class Inbox(list):
+    """Messages received on one subscription (``.subscription`` is its handle)."""
+
+    subscription: Any = None
+
+
 class RosClient:
     """An rclpy node in the test process, on its own context and domain, spun only while a
     test waits for something."""
@@ -105,10 +111,10 @@ class RosClient:
         self.executor.add_node(self.node)
         self._publishers: dict[str, Any] = {}
 
-    def collect(self, msg_type: Any, topic: str, qos: Any) -> list[Any]:
+    def collect(self, msg_type: Any, topic: str, qos: Any) -> "Inbox":
         """Subscribe; received messages are appended to the returned list."""
-        inbox: list[Any] = []
-        self.node.create_subscription(msg_type, topic, inbox.append, qos)
+        inbox = Inbox()
+        inbox.subscription = self.node.create_subscription(msg_type, topic, inbox.append, qos)
         return inbox
 
     def publisher(self, msg_type: Any, topic: str, qos: Any) -> Any:
@@ -131,16 +137,29 @@ class RosClient:
                 pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}\n{logs}")
             self.executor.spin_once(timeout_sec=0.05)
 
-    def call(self, srv_type: Any, name: str, request: Any, procs: tuple[NodeProcess, ...] = (), timeout: float = WAIT_S) -> Any:
-        """Call a service once it is available and return the response."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            self.wait_for(lambda: client.service_is_ready(), f"service {name}", timeout, procs)
-            future = client.call_async(request)
-            self.wait_for(future.done, f"reply of {name}", timeout, procs)
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+    def call(self, srv_type: Any, name: str, request: Any, procs: tuple[NodeProcess, ...] = (), timeout: float = WAIT_S,
+             attempts: int = 1) -> Any:
+        """Call a service once it is available and return the response.
+
+        ``attempts > 1`` (for idempotent services) re-sends on a fresh client after
+        ``timeout / attempts`` without a reply: after a server is killed its stale endpoint can
+        still look ready until discovery drops it, and a request sent to it is never answered.
+        """
+        for attempt in range(attempts):
+            client = self.node.create_client(srv_type, name)
+            try:
+                self.wait_for(lambda: client.service_is_ready(), f"service {name}", timeout, procs)
+                future = client.call_async(request)
+                if attempt == attempts - 1:
+                    self.wait_for(future.done, f"reply of {name}", timeout, procs)
+                else:
+                    retry_at = time.monotonic() + timeout / attempts
+                    self.wait_for(lambda: future.done() or time.monotonic() > retry_at, f"reply of {name}", timeout, procs)
+                if future.done():
+                    return future.result()
+            finally:
+                self.node.destroy_client(client)
+        raise AssertionError("unreachable: the last attempt waits or fails")
 
     def close(self) -> None:
         import rclpy
@@ -179,3 +198,66 @@ def node_factory(ros_domain: int, tmp_path_factory: pytest.TempPathFactory) -> I
     yield start
     for proc in reversed(started):
         proc.stop()
+
+
+class LockstepDriver:
+    """Drives env_node from the test: reset, then one action batch per step, waiting for the
+    transition batch with the matching seq."""
+
+    def __init__(self, client: RosClient, env_id: str, procs: tuple[NodeProcess, ...]) -> None:
+        from std_msgs.msg import String
+
+        from worldcloner_ros.nodes import names, qos
+        from worldcloner_ros.nodes.codec import default_codec
+
+        self.client, self.env_id, self.procs, self.codec = client, env_id, procs, default_codec()
+        self.actions = client.publisher(String, names.ACTIONS, qos.ACTIONS)
+        self.transitions = client.collect(String, names.TRANSITIONS, qos.TRANSITIONS)
+        self.seq = 0
+        self.num_envs = 0
+
+    def reset(self) -> Any:
+        from std_srvs.srv import Trigger
+
+        from worldcloner_ros.nodes import names
+        from worldcloner_ros.nodes.codec import EnvReset, Expectation
+
+        reply = EnvReset.from_wire(self.codec, self.client.call(Trigger, names.RESET, Trigger.Request(), self.procs).message, Expectation(self.env_id))
+        self.seq, self.num_envs = reply.seq - 1, reply.num_envs
+        self.client.wait_for(lambda: self.actions.get_subscription_count() > 0 and self.transitions.subscription.get_publisher_count() > 0,
+                             "action / transition topics matched with env_node", procs=self.procs)
+        return reply
+
+    def publish_text(self, text: str) -> None:
+        from std_msgs.msg import String
+
+        self.actions.publish(String(data=text))
+
+    def step(self, actions: Any) -> Any:
+        """Publish the next action batch and return the transition batch that answers it."""
+        from worldcloner_ros.nodes.codec import ActionBatch, Expectation, TransitionBatch
+
+        self.seq += 1
+        self.publish_text(ActionBatch(self.seq, self.env_id, actions).to_wire(self.codec))
+        return self.wait_transition(self.seq, Expectation(self.env_id, self.num_envs))
+
+    def wait_transition(self, seq: int, expect: Any) -> Any:
+        from worldcloner_ros.nodes.codec import TransitionBatch
+
+        def answered() -> Any:
+            while self.transitions:
+                batch = TransitionBatch.from_wire(self.codec, self.transitions.pop(0).data, expect)
+                if batch.seq == seq:
+                    return batch
+            return None
+
+        return self.client.wait_for(answered, f"transition batch {seq}", procs=self.procs)
+
+
+def latest_counters(diagnostics: list[Any], node_prefix: str) -> dict[str, str]:
+    """Key-values of the newest /diagnostics status whose name starts with ``node_prefix``."""
+    for array in reversed(diagnostics):
+        for status in array.status:
+            if status.name.startswith(node_prefix):
+                return {kv.key: kv.value for kv in status.values}
+    return {}

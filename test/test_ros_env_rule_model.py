@@ -1,0 +1,174 @@
+"""env_node + rule_model_node as real processes: the lockstep loop equals the in-process
+env, the rule model learns, freezes, detects an injected novelty (event content checked,
+latched for late joiners), dumps a valid rule set, and survives kill -9 with its rules."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+
+from conftest import LockstepDriver, latest_counters
+from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.nodes import names, qos
+from worldcloner_ros.nodes.codec import NUM_ACTIONS, default_codec
+from worldcloner_ros.world_model import RuleModel
+
+pytestmark = pytest.mark.ros
+
+ENV_ID = "NovGrid-LavaHurts-8x8-v0"  # lava harmless pre-novelty, deadly after
+NUM_ENVS = 8
+SEED = 11
+#: Batches learned before freezing (in-process this leaves no false detections for LavaHurts).
+LEARN_BATCHES = 800
+#: Frozen pre-novelty batches that must raise no novelty event.
+WATCH_BATCHES = 200
+#: Post-novelty batches within which the event must come (in-process: ~40).
+DETECT_WITHIN = 1000
+FAST = {"diagnostics_period_s": 0.1}
+#: Tries of an idempotent service call (a killed server's endpoint lingers in discovery).
+CALL_ATTEMPTS = 6
+#: Batches the loop may take to reach a (re)started rule model.
+JOIN_CHUNKS = 500
+
+
+@pytest.fixture(scope="module")
+def system(node_factory, ros_client, tmp_path_factory):
+    state_file = tmp_path_factory.mktemp("rule_model") / "rules.json"
+    env = node_factory("env_node", env_id=ENV_ID, num_envs=NUM_ENVS, seed=SEED, render_rate_hz=0.0, **FAST)
+    rules = node_factory("rule_model_node", env_id=ENV_ID, state_file=str(state_file), learning=True,
+                         save_period_s=0.2, rules_period_s=0.2, **FAST)
+    driver = LockstepDriver(ros_client, ENV_ID, (env,))
+    novelty = ros_client.collect(String, names.NOVELTY, qos.NOVELTY)
+    diagnostics = ros_client.collect(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
+    out = {"env": env, "rules": rules, "driver": driver, "novelty": novelty, "diagnostics": diagnostics,
+           "state_file": state_file, "rng": np.random.default_rng(SEED), "twin": NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED)}
+    driver.reset()
+    out["twin"].reset()  # env_node reset once at start-up; the service call was its second
+    out["twin"].reset()
+    out["warmup"] = _join_loop(out, ros_client)
+    return out
+
+
+def _join_loop(system, client) -> int:
+    """Drive until rule_model_node has seen the loop (discovery matched it); batches driven."""
+    for chunk in range(1, JOIN_CHUNKS + 1):
+        _drive(system, 1)
+        if _status(client, system, learning=True)["transitions_seen"] > 0:
+            return chunk
+    pytest.fail(f"rule_model_node saw none of {JOIN_CHUNKS} transition batches")
+
+
+def _drive(system, batches: int) -> list:
+    driver, rng, twin = system["driver"], system["rng"], system["twin"]
+    out = []
+    for _ in range(batches):
+        actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
+        out.append(driver.step(actions))
+        twin.step(actions)
+    return out
+
+
+def _status(client, system, learning: bool) -> dict:
+    reply = client.call(SetBool, names.SET_LEARNING, SetBool.Request(data=learning), (system["rules"],), attempts=CALL_ATTEMPTS)
+    assert reply.success
+    return default_codec().decode("rule_model_status", reply.message)
+
+
+def _dump(client, system) -> dict:
+    reply = client.call(Trigger, names.DUMP_RULES, Trigger.Request(), (system["rules"],), attempts=CALL_ATTEMPTS)
+    assert reply.success
+    return default_codec().decode("rule_set", reply.message)
+
+
+def test_lockstep_over_ros_equals_the_in_process_env(system, ros_client) -> None:
+    rng = np.random.default_rng(SEED + 1)
+    for _ in range(20):
+        actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
+        batch = system["driver"].step(actions)
+        step = system["twin"].step(actions)
+        np.testing.assert_array_equal(batch.next_states, step.next_states)
+        np.testing.assert_array_equal(batch.obs, step.obs)
+        np.testing.assert_array_equal(batch.rewards, step.rewards)
+
+
+def _wait_rule_model_batches(system, client, batches: int) -> None:
+    """Until rule_model_node's diagnostics count ``batches`` accepted transition batches."""
+    prefix = f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}"
+    client.wait_for(lambda: latest_counters(system["diagnostics"], prefix).get("transition_batches_accepted") == str(batches),
+                    f"rule_model_node to accept {batches} transition batches", procs=(system["rules"],))
+
+
+def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros_client) -> None:
+    _drive(system, LEARN_BATCHES)
+    driven = system["warmup"] + 20 + LEARN_BATCHES
+    _wait_rule_model_batches(system, ros_client, driven)  # once it joined: nothing lost, nothing twice
+    frozen = _status(ros_client, system, learning=False)
+    assert not frozen["learning"] and frozen["num_rules"] > 0
+    assert frozen["transitions_seen"] == driven * NUM_ENVS
+    _drive(system, WATCH_BATCHES)
+    assert not system["novelty"], f"false detection before injection: {system['novelty'][0].data}"
+
+    reply = ros_client.call(Trigger, names.INJECT_NOVELTY, Trigger.Request(), (system["env"],))
+    injection = default_codec().decode("novelty_injection", reply.message)
+    assert injection["novelty_injected"] and not injection["already_injected"]
+    system["twin"].inject_novelty()
+    for batches in range(1, DETECT_WITHIN + 1):
+        batch = _drive(system, 1)[0]
+        assert batch.novelty_injected
+        if system["novelty"]:
+            break
+    ros_client.wait_for(lambda: system["novelty"], "a novelty event", procs=(system["rules"],))
+    event = default_codec().decode("novelty_event", system["novelty"][0].data)
+    assert event["event_index"] == 0 and event["env_id"] == ENV_ID
+    assert event["detected_at_step"] > injection["total_steps"]
+    inner = event["event"]
+    # LavaHurts: forward onto lava, predicted "moves, goes on", observed "moves, episode ends".
+    assert inner["action"] == "forward" and inner["state"]["front_type"] == "lava"
+    assert inner["differing_features"] == ["terminated"]
+    assert inner["observed"]["agent_x"] == inner["predicted"]["agent_x"]
+    # adapt phase: the rule model learns again
+    assert _status(ros_client, system, learning=True)["learning"]
+
+
+def test_novelty_topic_is_latched_for_a_late_subscriber(system, ros_client) -> None:
+    late = ros_client.collect(String, names.NOVELTY, qos.NOVELTY)
+    ros_client.wait_for(lambda: late, "the latched novelty event", procs=(system["rules"],))
+    assert json.loads(late[0].data) == json.loads(system["novelty"][0].data)
+
+
+def test_dump_rules_is_a_valid_rule_set_that_round_trips(system, ros_client) -> None:
+    dumped = _dump(ros_client, system)
+    model = RuleModel.from_json(dumped)
+    assert len(model) == len(dumped["rules"]) > 0
+    assert model.to_json() == dumped
+
+
+def test_kill_9_restart_restores_the_rules_and_the_loop_continues(system, ros_client, node_factory) -> None:
+    _drive(system, 50)  # learning (adapt phase): the rules keep changing
+    _status(ros_client, system, learning=True)  # forces a save; the file now equals the live rules
+    before = _dump(ros_client, system)
+    system["rules"].kill9()
+    _drive(system, 30)  # env_node carries on without it
+    on_disk = RuleModel.load(system["state_file"]).to_json()
+    assert on_disk == before
+    restarted = node_factory("rule_model_node", **system["rules"].params)
+    system["rules"] = restarted
+    assert _dump(ros_client, system) == before
+    assert _status(ros_client, system, learning=True)["transitions_seen"] == 0  # a fresh process ...
+    _join_loop(system, ros_client)  # ... that joins the running loop and learns from it
+    assert f"reloaded from {system['state_file']}" in restarted.log()
+
+
+def test_diagnostics_report_counters(system, ros_client) -> None:
+    def env_counts() -> dict:
+        return latest_counters(system["diagnostics"], f"{names.NAMESPACE}/{names.ENV_NODE}")
+
+    steps = system["twin"].total_steps
+    ros_client.wait_for(lambda: env_counts().get("env_steps") == str(steps), f"env_node diagnostics env_steps == {steps}", procs=(system["env"],))
+    counts = env_counts()
+    assert counts["rejected_total"] == "0" and counts["novelty_injections"] == "1"
