@@ -129,7 +129,8 @@ class NovGridEnv(MiniGridEnv):
 
     @property
     def feature_schema(self) -> FeatureSchema:
-        raise NotImplementedError
+        """The schema of this env's symbolic state (each env class names its own)."""
+        raise NotImplementedError(f"{type(self).__name__} defines no feature_schema")
 
     @property
     def dynamics(self) -> Dynamics:
@@ -137,7 +138,7 @@ class NovGridEnv(MiniGridEnv):
         return self.POST_NOVELTY if self.novelty_injected else self.PRE_NOVELTY
 
     def inject_novelty(self) -> None:
-        """Switch to the post-novelty dynamics now (idempotent)."""
+        """Switch to the post-novelty dynamics from the next step on (idempotent)."""
         self.novelty_injected = True
 
     def _inject_if_due(self) -> None:
@@ -154,9 +155,6 @@ class NovGridEnv(MiniGridEnv):
             self.total_episodes += 1
         self._inject_if_due()
         return obs, reward, terminated, truncated, info
-
-    def _gen_grid(self, width: int, height: int) -> None:
-        raise NotImplementedError
 
 
 class DoorKeyChangeEnv(NovGridEnv):
