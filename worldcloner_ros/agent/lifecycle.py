@@ -194,6 +194,11 @@ class WorldClonerAgent:
             return
         self.phase = Phase.ADAPT
         self.detector = None
+        # Imagination can start at once from where the real copies stand now (their step
+        # counters are not part of the batch env interface: counted from 0).
+        batch = self.real.batch
+        for state, layout in zip(batch.states, batch.layouts):
+            self.pool.add(StartState(np.array(state), layout, 0))
         self._set_rule_learning(self._in_process)
         if self.adaptation.adapt_ent_coef is not None:
             self.ppo.ent_coef = self.adaptation.adapt_ent_coef
