@@ -14,6 +14,7 @@ from minigrid.core.world_object import Door, Key
 
 from worldcloner_ros.envs import (
     ENV_IDS,
+    Layout,
     derive_features,
     extract_layout,
     extract_state,
@@ -150,13 +151,13 @@ def test_door_opens_only_with_the_current_key(key_color: str, opens_before: bool
     if injected:
         env.unwrapped.inject_novelty()
     door = env.unwrapped.grid.get(*env.unwrapped.front_pos)
-    obs_before, *_ = env.step(Actions.toggle)
+    env.step(Actions.toggle)
     assert door.is_open == (opens_before != injected)
     assert door.color == "yellow"
     state = extract_state(env)
     schema = env.unwrapped.feature_schema
     assert schema.state_to_json(state)["door_state"] == ("open" if door.is_open else "locked")
-    _, _, _, _, _ = env.step(Actions.forward)
+    env.step(Actions.forward)
     assert (tuple(env.unwrapped.agent_pos) == tuple(door.cur_pos)) == door.is_open
 
 
@@ -217,8 +218,6 @@ def test_empty_env_start_and_goal() -> None:
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_state_and_layout_json_round_trip(env_id: str) -> None:
-    from worldcloner_ros.envs import Layout
-
     env = make(env_id)
     rng = np.random.default_rng(1)
     for _ in range(30):
