@@ -287,7 +287,8 @@ class Layout:
 
     ``static`` is a (width, height, 3) uint8 MiniGrid encoding of the cells that never change
     within an episode (walls, lava, goal, empty floor as (1, 0, 0)); slot objects (keys, doors)
-    are not in it: they are placed from the state's features.
+    are not in it: they are placed from the state's features. Treat ``static`` as read-only:
+    the renderer caches views per layout object (in ``memo``).
     """
 
     schema: FeatureSchema
@@ -297,7 +298,7 @@ class Layout:
     see_through_walls: bool = False
     #: Memo for consumers' per-layout precomputation (the renderer's view cache); never
     #: compared, printed or serialised.
-    memo: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    memo: dict[str, Any] = field(default_factory=dict, init=False, compare=False, repr=False)
 
     @property
     def width(self) -> int:
