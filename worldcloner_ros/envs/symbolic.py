@@ -7,6 +7,8 @@ state (real or imagined) from its base features and the layout.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
 from minigrid.core.world_object import Door, Key
@@ -115,11 +117,11 @@ def _set_front(state: np.ndarray, index: StateIndex, cell: tuple[int, int, int])
         state[index.front_type], state[index.front_color], state[index.front_state] = front_codes(cell)
 
 
-def cell_at(state: np.ndarray, layout: Layout, index: StateIndex, x: int, y: int) -> tuple[int, int, int]:
+def cell_at(state: Sequence[int], layout: Layout, index: StateIndex, x: int, y: int) -> tuple[int, int, int]:
     """MiniGrid encoding of world cell (x, y) in ``state``: slot objects over the static grid.
 
     Cells outside the grid read as walls (as MiniGrid's view does). A carried key is not in
-    any cell.
+    any cell. ``state`` is best a list (Python ints are cheaper to compare than numpy items).
     """
     if not (0 <= x < layout.width and 0 <= y < layout.height):
         return WALL_CELL
@@ -130,8 +132,8 @@ def cell_at(state: np.ndarray, layout: Layout, index: StateIndex, x: int, y: int
     for key in index.keys:
         if carrying != key.carry_code and state[key.x] == x and state[key.y] == y:
             return KEY, COLOR_TO_IDX[key.slot.color], 0
-    obj, color, st = layout.static[x, y]
-    return int(obj), int(color), int(st)
+    obj, color, st = layout.static[x, y].tolist()
+    return obj, color, st
 
 
 def derive_features(state: np.ndarray, layout: Layout) -> np.ndarray:
@@ -140,7 +142,8 @@ def derive_features(state: np.ndarray, layout: Layout) -> np.ndarray:
     index = layout.schema.state_index
     if out.shape != (len(layout.schema),):
         raise ValueError(f"state has shape {out.shape}, expected ({len(layout.schema)},) for schema {layout.schema.name!r}")
-    d = int(out[index.agent_dir])
-    fx, fy = int(out[index.agent_x]) + DIR_DX[d], int(out[index.agent_y]) + DIR_DY[d]
-    _set_front(out, index, cell_at(out, layout, index, fx, fy))
+    values = out.tolist()
+    d = values[index.agent_dir]
+    fx, fy = values[index.agent_x] + DIR_DX[d], values[index.agent_y] + DIR_DY[d]
+    _set_front(out, index, cell_at(values, layout, index, fx, fy))
     return out
