@@ -241,12 +241,28 @@ class LockstepDriver:
         self.publish_text(ActionBatch(self.seq, self.env_id, actions).to_wire(self.codec))
         return self.wait_transition(self.seq, Expectation(self.env_id, self.num_envs))
 
+    def repeat_until(self, joined: Callable[[], bool], tries: int = 200) -> None:
+        """Re-request the last step (env_node republishes it, stepping nothing) until
+        ``joined()``: a subscriber that discovery matched late still receives that batch, and
+        from then on every one, so its counts are exact."""
+        from worldcloner_ros.nodes.codec import ActionBatch, Expectation
+
+        for _ in range(tries):
+            if joined():
+                return
+            self.publish_text(ActionBatch(self.seq, self.env_id, [0] * self.num_envs).to_wire(self.codec))
+            self.wait_transition(self.seq, Expectation(self.env_id, self.num_envs))
+        pytest.fail(f"no subscriber joined after {tries} republished transition batches")
+
     def wait_transition(self, seq: int, expect: Any) -> Any:
-        from worldcloner_ros.nodes.codec import TransitionBatch
+        from worldcloner_ros.nodes.codec import TransitionBatch, WireError
 
         def answered() -> Any:
             while self.transitions:
-                batch = TransitionBatch.from_wire(self.codec, self.transitions.pop(0).data, expect)
+                try:
+                    batch = TransitionBatch.from_wire(self.codec, self.transitions.pop(0).data, expect)
+                except WireError:  # another test's hostile traffic on the same topic
+                    continue
                 if batch.seq == seq:
                     return batch
             return None

@@ -32,8 +32,6 @@ DETECT_WITHIN = 1000
 FAST = {"diagnostics_period_s": 0.1}
 #: Tries of an idempotent service call (a killed server's endpoint lingers in discovery).
 CALL_ATTEMPTS = 6
-#: Batches the loop may take to reach a (re)started rule model.
-JOIN_CHUNKS = 500
 
 
 @pytest.fixture(scope="module")
@@ -55,12 +53,10 @@ def system(node_factory, ros_client, tmp_path_factory):
 
 
 def _join_loop(system, client) -> int:
-    """Drive until rule_model_node has seen the loop (discovery matched it); batches driven."""
-    for chunk in range(1, JOIN_CHUNKS + 1):
-        _drive(system, 1)
-        if _status(client, system, learning=True)["transitions_seen"] > 0:
-            return chunk
-    pytest.fail(f"rule_model_node saw none of {JOIN_CHUNKS} transition batches")
+    """One step, repeated until rule_model_node has it (discovery matched it): batches it saw."""
+    _drive(system, 1)
+    system["driver"].repeat_until(lambda: _status(client, system, learning=True)["transitions_seen"] > 0)
+    return 1
 
 
 def _drive(system, batches: int) -> list:
