@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -135,6 +136,7 @@ class WorldClonerAgent:
         if policy_path is None:
             self.ppo = make_ppo(self.real, self.ppo_config, seed)
         else:
+            torch.set_num_threads(self.ppo_config.torch_threads)
             self.ppo = PPO.load(policy_path, env=self.real, device="cpu")
             self.ppo.set_random_seed(seed)
         # SB3's own learn() setup (logger, episode buffer, first reset); then we drive the loop.

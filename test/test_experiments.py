@@ -1,0 +1,56 @@
+"""The Table 1 runner on a tiny budget: records, resumability, summary, Markdown and plots."""
+
+import json
+
+import pytest
+
+from worldcloner_ros.experiments import reproduce, table1
+from worldcloner_ros.experiments.settings import env_id, setting
+
+TINY = dict(pre_steps=2048, post_steps=4096)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    root = tmp_path_factory.mktemp("results")
+    specs = [table1.RunSpec("LavaHurts", name, 0, **TINY) for name in ("ppo", "paper")]
+    written = table1.run_all(specs, root / "runs", progress=False)
+    return root, specs, written
+
+
+def test_runs_record_counters_and_provenance(results):
+    root, specs, written = results
+    assert len(written) == 2
+    record = json.loads(specs[1].path(root / "runs").read_text())
+    assert record["novelty_step"] >= TINY["pre_steps"]
+    assert record["real_steps"] - record["novelty_step"] >= TINY["post_steps"]
+    assert record["imagined_steps"] > 0 and record["detection_steps"][0] >= record["novelty_step"]
+    assert record["update_transitions"] == record["timeline"]["update_transitions"][-1]
+    assert record["realised_eta"] == pytest.approx(16 / 27)
+    assert {"commit", "machine", "versions"} <= set(record)
+    baseline = json.loads(specs[0].path(root / "runs").read_text())
+    assert baseline["imagined_steps"] == 0 and baseline["detection_steps"] == []
+
+
+def test_finished_runs_are_skipped(results):
+    root, specs, _ = results
+    assert table1.run_all(specs, root / "runs", progress=False) == []
+
+
+def test_summary_markdown_and_figure(results):
+    root, _, _ = results
+    table = reproduce.write_summary(root)
+    row = table["rows"]["LavaHurts"]["paper"]
+    assert row["seeds"] == [0] and row["pre_novelty"]["mean"] > 0.9
+    assert row["detection_delay"]["n"] == 1
+    md = (root / "table1.md").read_text()
+    assert "| LavaHurts | paper (WorldCloner)" in md and "1.07E+06" in md
+    assert (root / "figures" / "fig3_LavaHurts.png").stat().st_size > 0
+    assert 0.0 <= table["random_return"]["LavaHurts"] < 0.5
+
+
+def test_unknown_names_are_clear_errors():
+    with pytest.raises(ValueError, match="unknown novelty"):
+        env_id("LavaWarm")
+    with pytest.raises(ValueError, match="unknown setting"):
+        setting("fastest")
