@@ -40,15 +40,20 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
-from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, masks_array
+from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, high_bit, low_bit, masks_array
 from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
 
 #: Wire/persistence schema id of a serialised rule set.
 RULE_SET_SCHEMA = "rule_set/1"
 #: The memo of (state, action) -> AABI is dropped when it grows past this many entries.
-MEMO_LIMIT = 1 << 20
+MEMO_LIMIT = 1 << 16
 #: Bits per word of the compiled predict_batch tables.
 WORD_BITS = 64
+#: Relaxation tries the AABIs that would grow least, at most this many (a search bound:
+#: past it a point AABI is created, which later relaxes on its own).
+RELAX_CANDIDATES = 8
+#: Initial slot rows of an action's numpy interval arrays (doubled when full).
+INITIAL_SLOTS = 64
 
 
 class UpdateCase(str, Enum):
@@ -94,7 +99,13 @@ class FrozenModelError(RuntimeError):
 
 
 class _ActionIndex:
-    """Bitset index over one action's AABIs: ``bits[f][v]`` = slots of AABIs allowing v."""
+    """Index over one action's AABIs, by slot.
+
+    ``bits[f][v]`` is the Python-int bitset of slots whose AABI allows value v of feature f
+    (coverage of one state = one AND per feature); ``masks``/``lo``/``hi`` hold the same
+    AABIs as numpy rows (free slots are all-zero masks, which overlap nothing) for the
+    vectorised interval-interval tests and relaxation costs.
+    """
 
     def __init__(self, space: FeatureSpace) -> None:
         self.space = space
@@ -103,6 +114,9 @@ class _ActionIndex:
         self.used = 0
         # rows are indexed by the feature code itself (padded below the domain's low)
         self.bits: list[list[int]] = [[0] * (low + size) for low, size in zip(space.lows, space.sizes)]
+        self.masks = np.zeros((INITIAL_SLOTS, len(space)), dtype=np.int64)
+        self.lo = np.zeros_like(self.masks)
+        self.hi = np.zeros_like(self.masks)
 
     def add(self, box: PreconditionBox) -> None:
         if self.free:
@@ -110,34 +124,40 @@ class _ActionIndex:
         else:
             slot = len(self.slots)
             self.slots.append(None)
+            if slot == len(self.masks):
+                self.masks, self.lo, self.hi = (np.concatenate([a, np.zeros_like(a)]) for a in (self.masks, self.lo, self.hi))
         self.slots[slot] = box
         box.slot = slot
         self.used |= 1 << slot
-        self._mark(box.interval, 1 << slot)
+        self._mark(box.interval, slot)
 
     def remove(self, box: PreconditionBox) -> None:
-        bit = 1 << box.slot
-        self._unmark(box.interval, bit)
-        self.used &= ~bit
+        self._unmark(box.interval, box.slot)
+        self.used &= ~(1 << box.slot)
         self.slots[box.slot] = None
         self.free.append(box.slot)
         box.slot = -1
 
     def reshape(self, box: PreconditionBox, interval: Interval) -> None:
-        bit = 1 << box.slot
-        self._unmark(box.interval, bit)
+        self._unmark(box.interval, box.slot)
         box.interval = interval
-        self._mark(interval, bit)
+        self._mark(interval, box.slot)
 
-    def _mark(self, interval: Interval, bit: int) -> None:
+    def _mark(self, interval: Interval, slot: int) -> None:
+        bit = 1 << slot
         for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
             for b in bits_of(mask):
                 row[low + b] |= bit
+        self.masks[slot] = interval.masks
+        self.lo[slot] = [low_bit(m) for m in interval.masks]
+        self.hi[slot] = [high_bit(m) for m in interval.masks]
 
-    def _unmark(self, interval: Interval, bit: int) -> None:
+    def _unmark(self, interval: Interval, slot: int) -> None:
+        bit = ~(1 << slot)
         for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
             for b in bits_of(mask):
-                row[low + b] &= ~bit
+                row[low + b] &= bit
+        self.masks[slot] = 0
 
     def covering(self, state: list[int]) -> PreconditionBox | None:
         """The AABI holding ``state`` (AABIs of one action never overlap across rules)."""
@@ -145,15 +165,18 @@ class _ActionIndex:
         return self.slots[(hits & -hits).bit_length() - 1] if hits else None
 
     def overlapping(self, interval: Interval) -> list[PreconditionBox]:
-        hits = self.used
-        for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
-            allowed = 0
-            for b in bits_of(mask):
-                allowed |= row[low + b]
-            hits &= allowed
-            if not hits:
-                return []
-        return [self.slots[i] for i in bits_of(hits)]
+        """AABIs with no separating axis from ``interval``."""
+        masks = self.masks[: len(self.slots)]
+        hits = np.flatnonzero(np.all(masks & np.array(interval.masks, dtype=np.int64), axis=1))
+        return [self.slots[i] for i in hits.tolist()]
+
+    def hull_growth(self, slots: np.ndarray, state_bits: np.ndarray) -> np.ndarray:
+        """Feature vectors each slot's AABI would newly cover if relaxed to the state."""
+        lo, hi, masks = self.lo[slots], self.hi[slots], self.masks[slots]
+        ordinal = np.array(self.space.ordinal)
+        old = np.where(ordinal, hi - lo + 1, np.bitwise_count(masks))
+        new = np.where(ordinal, np.maximum(hi, state_bits) - np.minimum(lo, state_bits) + 1, np.bitwise_count(masks | (1 << state_bits)))
+        return np.prod(new.astype(np.float64), axis=1) - np.prod(old.astype(np.float64), axis=1)
 
     def boxes(self) -> list[PreconditionBox]:
         return [box for box in self.slots if box is not None]
@@ -187,7 +210,8 @@ class RuleModel:
         self._rules: dict[int, Rule] = {}
         self._by_key: dict[tuple[int, frozenset[Effect]], Rule] = {}
         self._index = [_ActionIndex(self.space) for _ in range(num_actions)]
-        self._memo: dict[tuple[bytes, int], tuple[PreconditionBox, dict[tuple[bytes, bool, bool], Effect]]] = {}
+        self._memo: dict[tuple[bytes, int], tuple[PreconditionBox, int]] = {}  # (state, action) -> (AABI, version)
+        self._effects: dict[bytes, Effect] = {}  # interned effects by their packed row
         self._effect_arrays: dict[Effect, tuple[np.ndarray, np.ndarray]] = {}
         self._compiled: _Compiled | None = None
         base = list(self.space.base)
@@ -195,6 +219,7 @@ class RuleModel:
         self._base_take = slice(0, len(base)) if prefix else np.asarray(base)
         self._lows = schema.lows
         self._highs = schema.highs
+        self._ordinal = np.array(self.space.ordinal)
         self._low_list: list[int] = self._lows.tolist()
         self._high_list: list[int] = self._highs.tolist()
 
@@ -309,36 +334,64 @@ class RuleModel:
 
     def update(self, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome) -> UpdateResult:
         """Learn from one transition; returns the case taken and the explaining rule."""
-        if not self._learning:
-            raise FrozenModelError("rule model is frozen (learning=False): set model.learning = True to update it")
-        state = np.asarray(state, dtype=STATE_DTYPE)
-        next_state = np.asarray(next_state, dtype=STATE_DTYPE)
-        memo_key = (state.tobytes(), action)
-        next_key = (next_state[self._base_take].tobytes(), bool(outcome.terminated), bool(outcome.goal_reached))
-        memo = self._memo.get(memo_key)
-        if memo is not None:
-            effect = memo[1].get(next_key)
-            if effect is not None:
-                return self._no_change(memo[0], effect)
+        self._check_learning()
         action = self._check_action(action)
         s = self._as_list(state, "state")
         effect = Effect.between(self.space, s, self._as_list(next_state, "next_state"), outcome)
-        box = self._index[action].covering(s)
-        if box is not None and effect in box.rule.counts:
-            result = self._no_change(box, effect)
-        elif box is not None:
-            result = self._resolve_collision(box, s, action, effect)
-        else:
-            result = self._relax(s, action, effect) or self._create(s, action, effect)
-        self._remember(memo_key, next_key, s, action, effect)
-        return result
+        return self._update_one(s, (np.asarray(state, dtype=STATE_DTYPE).tobytes(), action), action, effect)
 
     def update_batch(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray, terminated: np.ndarray, goal_reached: np.ndarray) -> list[UpdateResult]:
-        """``update`` for each row of a transition batch, in order."""
-        states = np.asarray(states, dtype=STATE_DTYPE)
+        """``update`` for each row of a transition batch, in order (validation and effects vectorised)."""
+        self._check_learning()
+        states = np.ascontiguousarray(states, dtype=STATE_DTYPE)
         next_states = np.asarray(next_states, dtype=STATE_DTYPE)
-        outcomes = [Outcome(bool(t), bool(g)) for t, g in zip(terminated, goal_reached)]
-        return [self.update(s, int(a), sn, o) for s, a, sn, o in zip(states, actions, next_states, outcomes)]
+        actions = np.asarray(actions)
+        count, n = states.shape[0], len(self.space)
+        for name, array, shape in (("states", states, (count, n)), ("next_states", next_states, (count, n)), ("actions", actions, (count,)), ("terminated", np.asarray(terminated), (count,)), ("goal_reached", np.asarray(goal_reached), (count,))):
+            if array.shape != shape:
+                raise ValueError(f"update_batch: {name} has shape {array.shape}, expected {shape}")
+        for name, array in (("states", states), ("next_states", next_states)):
+            bad = np.flatnonzero(np.any((array < self._lows) | (array > self._highs), axis=1))
+            if len(bad):
+                raise ValueError(f"update_batch: {name}[{bad[0]}] = {array[bad[0]].tolist()} is not a valid state of schema {self.schema.name!r}")
+        if np.any((actions < 0) | (actions >= self.num_actions)):
+            raise ValueError(f"update_batch: actions must lie in 0..{self.num_actions - 1}, got {actions[(actions < 0) | (actions >= self.num_actions)][0]}")
+        base = np.asarray(self.space.base)
+        prior, after = states[:, base], next_states[:, base]
+        changes = np.where(self._ordinal[base], after - prior, np.where(after != prior, after, UNCHANGED))
+        effect_rows = np.ascontiguousarray(np.concatenate([changes, np.asarray(terminated)[:, None], np.asarray(goal_reached)[:, None]], axis=1), dtype=STATE_DTYPE)
+        state_bytes, effect_bytes = states.tobytes(), effect_rows.tobytes()
+        state_size, effect_size = n * states.itemsize, effect_rows.shape[1] * effect_rows.itemsize
+        effects = self._effects
+        results = []
+        for i, (s, action) in enumerate(zip(states.tolist(), actions.tolist())):
+            key = effect_bytes[i * effect_size : (i + 1) * effect_size]
+            effect = effects.get(key)
+            if effect is None:
+                row = effect_rows[i].tolist()
+                effect = effects[key] = Effect(tuple(row[:-2]), bool(row[-2]), bool(row[-1]))
+            results.append(self._update_one(s, (state_bytes[i * state_size : (i + 1) * state_size], action), action, effect))
+        return results
+
+    def _update_one(self, s: list[int], memo_key: tuple[bytes, int], action: int, effect: Effect) -> UpdateResult:
+        """Algorithm 1 for one validated transition: dispatch to the four cases."""
+        memo = self._memo.get(memo_key)
+        if memo is not None and memo[1] == self.version:
+            box = memo[0]
+        else:
+            box = self._index[action].covering(s)
+        if box is not None and effect in box.rule.counts:
+            if len(self._memo) >= MEMO_LIMIT:
+                self._memo.clear()
+            self._memo[memo_key] = (box, self.version)
+            return self._no_change(box, effect)
+        if box is not None:
+            return self._resolve_collision(box, s, action, effect)
+        return self._relax(s, action, effect) or self._create(s, action, effect)
+
+    def _check_learning(self) -> None:
+        if not self._learning:
+            raise FrozenModelError("rule model is frozen (learning=False): set model.learning = True to update it")
 
     def _no_change(self, box: PreconditionBox, effect: Effect) -> UpdateResult:
         """Case 1: the AABI holding s belongs to a rule with the observed effect."""
@@ -353,10 +406,9 @@ class RuleModel:
     def _create(self, s: list[int], action: int, effect: Effect) -> UpdateResult:
         """Case 2: a point AABI for s, in the rule of this action and effect (new if none)."""
         rule = self._by_key.get((action, frozenset((effect,)))) or self._new_rule(action, (effect,))
-        self._add_box(rule, PreconditionBox(Interval.point(self.space, s), rule, {effect: 1}))
-        rule.counts[effect] = rule.counts.get(effect, 0) + 1
-        self._changed()
-        return UpdateResult(UpdateCase.CREATION, rule.id)
+        box = PreconditionBox(Interval.point(self.space, s), rule)
+        self._add_box(rule, box)
+        return self._credit(box, effect, UpdateCase.CREATION)
 
     def _relax(self, s: list[int], action: int, effect: Effect) -> UpdateResult | None:
         """Case 3: expand the AABI of a rule with this effect that grows least to hold s.
@@ -365,47 +417,64 @@ class RuleModel:
         every other rule of the action with the interval separating-axis test; on a collision
         the rules are not merged: that expansion is refused and the next candidate tried
         (s lies outside the other rule's AABI, so there is nothing of it to split). Same-rule
-        AABIs the expansion touches are merged into it. None if no rule with the effect can
-        take s without covering another rule's AABI.
+        AABIs the expansion touches are merged into it. Candidates go nearest first (fewest
+        newly covered states), at most ``RELAX_CANDIDATES``. None if none can take s.
         """
         index = self._index[action]
+        boxes = [box for rule in self._by_key.values() if rule.action == action and effect in rule.counts for box in rule.boxes]
+        if not boxes:
+            return None
         point = Interval.point(self.space, s)
-        candidates = []
-        for rule in self._by_key.values():
-            if rule.action == action and effect in rule.counts:
-                for box in rule.boxes:
-                    hull = box.interval.hull(point)
-                    candidates.append((hull.volume - box.interval.volume, len(candidates), box, hull))
-        candidates.sort(key=lambda c: (c[0], c[1]))
-        for _, _, box, hull in candidates:
-            relaxed = self._collision_free_hull(index, box, hull)
+        state_bits = np.array(s, dtype=np.int64) - self._lows
+        growth = index.hull_growth(np.array([box.slot for box in boxes]), state_bits)
+        for candidate in np.argsort(growth, kind="stable")[:RELAX_CANDIDATES].tolist():
+            box = boxes[candidate]
+            relaxed = self._collision_free_hull(index, box, box.interval.hull(point))
             if relaxed is None:
                 continue
             interval, absorbed = relaxed
-            rule = box.rule
             for other in absorbed:
                 for e, count in other.counts.items():
                     box.counts[e] = box.counts.get(e, 0) + count
                 self._remove_box(other)
             index.reshape(box, interval)
-            box.counts[effect] = box.counts.get(effect, 0) + 1
-            rule.counts[effect] += 1
-            self._changed()
-            return UpdateResult(UpdateCase.RELAXATION, rule.id)
+            return self._credit(box, effect, UpdateCase.RELAXATION)
         return None
 
-    @staticmethod
-    def _collision_free_hull(index: _ActionIndex, box: PreconditionBox, hull: Interval) -> tuple[Interval, list[PreconditionBox]] | None:
+    def _credit(self, box: PreconditionBox, effect: Effect, case: UpdateCase) -> UpdateResult:
+        """Count the transition in the AABI and its rule after a structural change."""
+        box.counts[effect] = box.counts.get(effect, 0) + 1
+        box.rule.counts[effect] = box.rule.counts.get(effect, 0) + 1
+        self._changed()
+        return UpdateResult(case, box.rule.id)
+
+    def _collision_free_hull(self, index: _ActionIndex, box: PreconditionBox, hull: Interval) -> tuple[Interval, list[PreconditionBox]] | None:
         """``hull`` grown over the same-rule AABIs it touches, and those AABIs; None on collision."""
+        ordinal = self._ordinal
+        masks = np.array(hull.masks, dtype=np.int64)
+        lo, hi = index.lo[box.slot].copy(), index.hi[box.slot].copy()
+        lo, hi = np.minimum(lo, self._low_bits(hull)), np.maximum(hi, self._high_bits(hull))
         while True:
-            touched = [other for other in index.overlapping(hull) if other is not box]
-            if any(other.rule is not box.rule for other in touched):
+            rows = index.masks[: len(index.slots)]
+            touched = np.flatnonzero(np.all(rows & masks, axis=1))
+            touched = touched[touched != box.slot]
+            if any(index.slots[i].rule is not box.rule for i in touched.tolist()):
                 return None
-            partial = [other for other in touched if not other.interval.issubset(hull)]
-            if not partial:
-                return hull, touched
-            for other in partial:
-                hull = hull.hull(other.interval)
+            partial = touched[np.any(rows[touched] & ~masks, axis=1)]
+            if not len(partial):
+                return Interval(self.space, masks.tolist()), [index.slots[i] for i in touched.tolist()]
+            lo = np.minimum(lo, index.lo[partial].min(axis=0))
+            hi = np.maximum(hi, index.hi[partial].max(axis=0))
+            spans = ((np.int64(1) << (hi + 1)) - 1) ^ ((np.int64(1) << lo) - 1)
+            masks = np.where(ordinal, spans, masks | np.bitwise_or.reduce(rows[partial], axis=0))
+
+    @staticmethod
+    def _low_bits(interval: Interval) -> np.ndarray:
+        return np.array([low_bit(m) for m in interval.masks], dtype=np.int64)
+
+    @staticmethod
+    def _high_bits(interval: Interval) -> np.ndarray:
+        return np.array([high_bit(m) for m in interval.masks], dtype=np.int64)
 
     def _resolve_collision(self, box: PreconditionBox, s: list[int], action: int, effect: Effect) -> UpdateResult:
         """Case 4: s lies in an AABI whose rule has another effect.
@@ -461,17 +530,7 @@ class RuleModel:
                 del self._by_key[(rule.action, rule.support)]
 
     def _changed(self) -> None:
-        self.version += 1
-        self._memo.clear()
-
-    def _remember(self, memo_key: tuple[bytes, int], next_key: tuple[bytes, bool, bool], s: list[int], action: int, effect: Effect) -> None:
-        box = self._index[action].covering(s)
-        if box is None or effect not in box.rule.counts:
-            return
-        if len(self._memo) >= MEMO_LIMIT:
-            self._memo.clear()
-        entry = self._memo.setdefault(memo_key, (box, {}))
-        entry[1][next_key] = effect
+        self.version += 1  # memo entries of older versions are ignored from now on
 
     def forget_evidence(self) -> None:
         """Drop per-AABI observation counts (rule counts stay), e.g. on a novelty event.
