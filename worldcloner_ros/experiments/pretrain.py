@@ -9,6 +9,7 @@ env's target (or the step budget runs out). The checkpoint goes to
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -17,10 +18,12 @@ import numpy as np
 from tqdm import tqdm
 
 from worldcloner_ros.agent import PPOConfig, WorldClonerAgent
+from worldcloner_ros.agent.lifecycle import META_FILE
 from worldcloner_ros.envs import NovGridBatch
 from worldcloner_ros.experiments.settings import NOVELTIES, PRETRAIN_TARGETS, PRETRAIN_WINDOW, env_id, provenance, shipped_checkpoint
 
 DEFAULT_MAX_STEPS = 3_000_000
+DEFAULT_SAVE_EVERY = 200_000
 
 
 def recent_return(agent: WorldClonerAgent, window: int) -> float:
@@ -31,39 +34,59 @@ def recent_return(agent: WorldClonerAgent, window: int) -> float:
 
 def pretrain(novelty: str, out_dir: Path, seed: int = 0, max_steps: int = DEFAULT_MAX_STEPS,
              target: float | None = None, window: int = PRETRAIN_WINDOW, config: PPOConfig | None = None,
-             progress: bool = True) -> dict[str, Any]:
-    """Train until converged; save the checkpoint; return a summary (also in its meta.json)."""
+             progress: bool = True, save_every: int = DEFAULT_SAVE_EVERY) -> dict[str, Any]:
+    """Train until converged; save the checkpoint; return a summary (also in its meta.json).
+
+    Resumable: an unconverged checkpoint in ``out_dir`` (written every ``save_every`` real
+    steps) is loaded and training continues from it; a converged one is returned as is.
+    """
     target = PRETRAIN_TARGETS[novelty] if target is None else target
     config = config or PPOConfig()
     batch = NovGridBatch(env_id(novelty), config.num_envs, seed=seed)
-    agent = WorldClonerAgent(batch, ppo_config=config, seed=seed)
+    previous = _previous_summary(out_dir)
+    if previous is not None and previous["converged"]:
+        return previous
+    if previous is None:
+        agent, done_before = WorldClonerAgent(batch, ppo_config=config, seed=seed), 0
+    else:
+        agent, done_before = WorldClonerAgent.load(out_dir, batch, seed=seed), int(previous["real_steps"])
     start = time.perf_counter()
-    bar = tqdm(total=max_steps, unit="step", unit_scale=True, desc=f"pretrain {novelty}", disable=not progress)
+    bar = tqdm(total=max_steps, initial=done_before, unit="step", unit_scale=True, desc=f"pretrain {novelty}", disable=not progress)
+    next_save = save_every
 
-    def report(a: WorldClonerAgent) -> None:
-        bar.update(a.ppo_config.num_envs * a.ppo_config.n_steps)
-        bar.set_postfix(ret=f"{recent_return(a, window):.3f}", rules=len(a.rule_model))
+    def summary() -> dict[str, Any]:
+        seconds = time.perf_counter() - start
+        ret = recent_return(agent, window)
+        return {
+            "novelty": novelty, "env_id": env_id(novelty), "seed": seed, "real_steps": done_before + agent.real_steps,
+            "episodes": len(agent.episodes), "final_return": ret, "window": window, "target": target,
+            "converged": len(agent.episodes) >= window and ret >= target, "rules": len(agent.rule_model),
+            "seconds": round(seconds, 1), "steps_per_second": round(agent.real_steps / seconds, 1), **provenance(),
+        }
 
-    while agent.real_steps < max_steps and not (len(agent.episodes) >= window and recent_return(agent, window) >= target):
+    while done_before + agent.real_steps < max_steps and not (len(agent.episodes) >= window and recent_return(agent, window) >= target):
         agent.iterate()
-        report(agent)
+        bar.update(config.num_envs * config.n_steps)
+        bar.set_postfix(ret=f"{recent_return(agent, window):.3f}", rules=len(agent.rule_model))
+        if agent.real_steps >= next_save:
+            agent.save(out_dir, meta={"pretrain": summary()})
+            next_save += save_every
     bar.close()
-    seconds = time.perf_counter() - start
-    summary = {
-        "novelty": novelty, "env_id": env_id(novelty), "seed": seed, "real_steps": agent.real_steps,
-        "episodes": len(agent.episodes), "final_return": recent_return(agent, window), "window": window,
-        "target": target, "converged": recent_return(agent, window) >= target, "rules": len(agent.rule_model),
-        "seconds": round(seconds, 1), "steps_per_second": round(agent.real_steps / seconds, 1), **provenance(),
-    }
-    agent.save(out_dir, meta={"pretrain": summary})
-    return summary
+    result = summary()
+    agent.save(out_dir, meta={"pretrain": result})
+    return result
+
+
+def _previous_summary(out_dir: Path) -> dict[str, Any] | None:
+    meta = out_dir / META_FILE
+    return json.loads(meta.read_text()).get("pretrain") if meta.is_file() else None
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="scripts/pretrain", description="Pretrain a converged pre-novelty policy + rule set (Algorithm 2, phase 1) and save the checkpoint.")
+    parser = argparse.ArgumentParser(prog="scripts/pretrain", description="Pretrain a converged pre-novelty policy + rule set (Algorithm 2, phase 1) and save the checkpoint. Resumable: an unconverged checkpoint (saved every 200k steps) is continued, a converged one is kept.")
     parser.add_argument("novelty", nargs="+", choices=sorted(NOVELTIES), help="novelty env(s) to pretrain, by paper name")
     parser.add_argument("--seed", type=int, default=0, help="seed of env copies and policy (default 0)")
-    parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS, help="real env step budget per env (default %(default)s)")
+    parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS, help="real env step budget per env, resumed runs included (default %(default)s)")
     parser.add_argument("--target", type=float, default=None, help="stop when the recent mean return reaches this (default: per env, see experiments/settings.py)")
     parser.add_argument("--window", type=int, default=PRETRAIN_WINDOW, help="episodes in the convergence mean (default %(default)s)")
     parser.add_argument("--out", type=Path, default=None, help="checkpoint directory (default: the shipped worldcloner_ros/checkpoints/<novelty>); with several envs, <out>/<novelty>")
