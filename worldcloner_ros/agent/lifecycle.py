@@ -34,7 +34,7 @@ from worldcloner_ros.agent.imagined_env import ImaginedEnv, NoRuleChoice, StartS
 from worldcloner_ros.agent.policy import PPOConfig, make_ppo
 from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchStepLike, BatchVecEnv, MixedVecEnv, imagined_copies
 from worldcloner_ros.envs import Outcome
-from worldcloner_ros.metrics import UpdateTimeline
+from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel, UpdateCase
 
 POLICY_FILE = "policy.zip"
@@ -150,7 +150,6 @@ class WorldClonerAgent:
         self.detector: NoveltyDetector | None = None
         self.mixed: MixedVecEnv | None = None
         self._mixed_buffer: RolloutBuffer | None = None
-        self.imagined_steps_total = 0
         self.update_transitions = 0
         self.timeline = UpdateTimeline()
         self.detections: list[tuple[int, Any]] = []
@@ -167,7 +166,8 @@ class WorldClonerAgent:
         return self.mixed.imagined_steps if self.mixed is not None else 0
 
     @property
-    def episodes(self):
+    def episodes(self) -> EpisodeLog:
+        """Finished real episodes (end step, return, length, shortcut use)."""
         return self.real.episodes
 
     @property
