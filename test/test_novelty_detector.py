@@ -49,14 +49,21 @@ def test_same_rule_violated_n_consecutive_times() -> None:
 
 
 def test_same_state_failing_more_than_n_consecutive_visits() -> None:
+    """The forward rule holds elsewhere in between (no trigger 1), but (2, 2) keeps failing."""
     model = frozen_forward_model()
     detector = NoveltyDetector(model, n=3)
-    unknown = pose(0, 0, "down")  # no rule covers it: every visit is a failed prediction
-    for _ in range(3):
-        assert detector.observe(unknown, FORWARD, pose(0, 1, "down"), NOTHING) is None
-    event = detector.observe(unknown, FORWARD, pose(0, 1, "down"), NOTHING)
-    assert event.trigger is NoveltyTrigger.STATE_FAILURE and event.rule_id is None and event.predicted is None
-    assert event.to_json(POSE)["predicted"] is None
+    for visit in range(3):
+        assert detector.observe(pose(2, 2), FORWARD, pose(2, 2), NOTHING) is None
+        assert detector.observe(pose(3 + visit, 3), FORWARD, pose(4 + visit, 3), NOTHING) is None
+    event = detector.observe(pose(2, 2), FORWARD, pose(2, 2), NOTHING)
+    assert event.trigger is NoveltyTrigger.STATE_FAILURE and event.rule_id == model.covering_rule(pose(2, 2), FORWARD).id
+    assert event.differing_features == ("agent_x",) and event.to_json(POSE)["trigger"] == "state_failure"
+
+
+def test_states_no_rule_covers_are_not_novelty() -> None:
+    detector = NoveltyDetector(frozen_forward_model())
+    unknown = pose(0, 0, "down")
+    assert all(detector.observe(unknown, FORWARD, pose(0, 1, "down"), NOTHING) is None for _ in range(10))
 
 
 def test_a_successful_visit_resets_the_state_count() -> None:

@@ -8,11 +8,14 @@ outcome differ from the observed ones (the paper's "1-step predictive error", as
 
 from __future__ import annotations
 
+import argparse
 import csv
+import json
 import subprocess
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -26,6 +29,10 @@ EVAL_EVERY = 100
 EVAL_STEPS = 1000
 #: Seed offset of the evaluation streams, so they never replay the training stream.
 EVAL_SEED_OFFSET = 1_000_000
+#: "Near-perfect" prediction (the paper's Figure 5 wording): at most this error rate.
+NEAR_PERFECT = 0.01
+DEFAULT_TRAIN_STEPS = 20_000
+DEFAULT_SEEDS = (0, 1, 2)
 #: Lockstep copies for the evaluation streams (speed only: each is still a random policy).
 EVAL_COPIES = 16
 
@@ -102,14 +109,25 @@ class AccuracyCurve:
     num_rules: np.ndarray  # (K,)
     num_intervals: np.ndarray  # (K,)
 
-    @property
-    def steps_to_zero(self) -> int | None:
-        """First evaluation point from which the error stays 0 to the end; None if never."""
-        nonzero = np.flatnonzero(self.error > 0)
-        if len(nonzero) == 0:
+    def steps_to(self, threshold: float = 0.0) -> int | None:
+        """First evaluation point from which the error stays <= threshold to the end; None if never."""
+        above = np.flatnonzero(self.error > threshold)
+        if len(above) == 0:
             return int(self.train_steps[0])
-        last = nonzero[-1]
+        last = above[-1]
         return None if last + 1 >= len(self.error) else int(self.train_steps[last + 1])
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "env_id": self.env_id,
+            "seed": self.seed,
+            "train_steps": int(self.train_steps[-1]),
+            "steps_to_zero_error": self.steps_to(0.0),
+            "steps_to_near_perfect": self.steps_to(NEAR_PERFECT),
+            "final_error": float(self.error[-1]),
+            "num_rules": int(self.num_rules[-1]),
+            "num_intervals": int(self.num_intervals[-1]),
+        }
 
 
 def accuracy_curve(env_id: str, train_steps: int, seed: int, eval_every: int = EVAL_EVERY, eval_steps: int = EVAL_STEPS) -> AccuracyCurve:
@@ -166,3 +184,40 @@ def plot_curves(curves: Sequence[AccuracyCurve], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="scripts/reproduce_rule_accuracy", description="Paper Figure 5 protocol: train the rule model on random-policy transitions and every 100 steps measure the mean 1-step prediction error over 1,000 fresh random-policy steps. Writes <prefix>.csv, .png and .json (seed and git commit recorded) and prints the steps to zero error.")
+    parser.add_argument("--envs", nargs="+", default=list(ACCURACY_ENVS), choices=sorted(ENV_IDS), help="envs (default: Empty, DoorKeyChange, LavaProof, LavaHurts)")
+    parser.add_argument("--train-steps", type=int, default=DEFAULT_TRAIN_STEPS, help="training transitions per curve (default %(default)s)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS), help="one curve per seed (default 0 1 2)")
+    parser.add_argument("--eval-every", type=int, default=EVAL_EVERY, help="training steps between evaluations (default %(default)s)")
+    parser.add_argument("--eval-steps", type=int, default=EVAL_STEPS, help="fresh random-policy steps per evaluation (default %(default)s)")
+    parser.add_argument("--out-prefix", type=Path, default=Path("results/rule_accuracy"), help="output path without extension (default %(default)s)")
+    args = parser.parse_args(argv)
+    if min(args.train_steps, args.eval_every, args.eval_steps) < 1 or args.train_steps < args.eval_every:
+        parser.error("--train-steps, --eval-every and --eval-steps must be positive, and --train-steps >= --eval-every")
+    started = time.time()
+    curves = []
+    for env_id in args.envs:
+        for seed in args.seeds:
+            curve = accuracy_curve(env_id, args.train_steps, seed, args.eval_every, args.eval_steps)
+            curves.append(curve)
+            s = curve.summary()
+            print(f"{env_id} seed {seed}: zero error from {s['steps_to_zero_error']} steps, <= {NEAR_PERFECT:.0%} from {s['steps_to_near_perfect']} steps; final error {s['final_error']:.4f}, {s['num_rules']} rules / {s['num_intervals']} AABIs", flush=True)
+    write_csv(curves, args.out_prefix.with_suffix(".csv"))
+    plot_curves(curves, args.out_prefix.with_suffix(".png"))
+    report = {
+        "schema": "rule_accuracy_results/1",
+        "git_commit": git_commit(),
+        "seeds": args.seeds,
+        "protocol": {"train_steps": args.train_steps, "eval_every": args.eval_every, "eval_steps": args.eval_steps, "policy": "uniform random", "near_perfect": NEAR_PERFECT},
+        "wall_s": round(time.time() - started, 1),
+        "curves": [c.summary() for c in curves],
+    }
+    args.out_prefix.with_suffix(".json").write_text(json.dumps(report, indent=1))
+    print(f"wrote {args.out_prefix}.csv/.png/.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -5,9 +5,11 @@ Two triggers (paper, "Novelty Detection"), ``n`` = 2 by default:
 1. ``rule_violation``: the same rule is violated ``n`` consecutive times it applies (its
    preconditions match but the observed next state or outcome is not its effect);
 2. ``state_failure``: the same observed state fails prediction on more than ``n``
-   consecutive visits. A visit is the state with the same action, so that a random or
-   exploring policy's other actions do not reset the count (for a greedy deployed policy the
-   two coincide). A state no rule covers counts as a failed prediction.
+   consecutive visits, even where its rule holds elsewhere in between (a general rule, e.g.
+   "forward moves", violated only at the lava cells). A visit is the state with the same
+   action, so that a random or exploring policy's other actions do not reset the count (for
+   a greedy deployed policy the two coincide). A state no rule covers has no prediction to
+   fail: it is not evidence of novelty (a frozen model's gaps are not changes of the world).
 
 The detector only reads the model: it never changes rules. An event carries what was
 violated (rule, state, action, predicted vs observed, the differing features): the novelty's
@@ -24,7 +26,7 @@ import numpy as np
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
 from worldcloner_ros.world_model.rule import ACTION_NAMES
-from worldcloner_ros.world_model.rule_model import RuleModel
+from worldcloner_ros.world_model.rule_model import Prediction, RuleModel
 
 #: Paper setting of the sensitivity hyperparameter n.
 DEFAULT_N = 2
@@ -42,12 +44,12 @@ class NoveltyEvent:
     """A detected novelty: the transition that completed a trigger and what differed."""
 
     trigger: NoveltyTrigger
-    rule_id: int | None
+    rule_id: int
     state: np.ndarray
     action: int
-    predicted: np.ndarray | None
+    predicted: np.ndarray
     observed: np.ndarray
-    predicted_outcome: Outcome | None
+    predicted_outcome: Outcome
     observed_outcome: Outcome
     differing_features: tuple[str, ...]
     observation_index: int
@@ -60,9 +62,9 @@ class NoveltyEvent:
             "rule_id": self.rule_id,
             "action": ACTION_NAMES[self.action],
             "state": schema.state_to_json(self.state),
-            "predicted": None if self.predicted is None else schema.state_to_json(self.predicted),
+            "predicted": schema.state_to_json(self.predicted),
             "observed": schema.state_to_json(self.observed),
-            "predicted_outcome": None if self.predicted_outcome is None else self.predicted_outcome.to_json(),
+            "predicted_outcome": self.predicted_outcome.to_json(),
             "observed_outcome": self.observed_outcome.to_json(),
             "differing_features": list(self.differing_features),
             "observation_index": self.observation_index,
@@ -94,15 +96,16 @@ class NoveltyDetector:
         next_state = np.asarray(next_state, dtype=STATE_DTYPE)
         outcome = Outcome(bool(outcome.terminated), bool(outcome.goal_reached))
         prediction = self.model.predict(state, action)
-        failed = prediction is None or not self.model.explains(prediction, next_state, outcome)
+        if prediction is None:
+            return None
+        failed = not self.model.explains(prediction, next_state, outcome)
         trigger = None
-        if prediction is not None:
-            if failed:
-                streak = self._rule_streaks[prediction.rule_id] = self._rule_streaks.get(prediction.rule_id, 0) + 1
-                if streak >= self.n:
-                    trigger = NoveltyTrigger.RULE_VIOLATION
-            else:
-                self._rule_streaks.pop(prediction.rule_id, None)
+        if failed:
+            streak = self._rule_streaks[prediction.rule_id] = self._rule_streaks.get(prediction.rule_id, 0) + 1
+            if streak >= self.n:
+                trigger = NoveltyTrigger.RULE_VIOLATION
+        else:
+            self._rule_streaks.pop(prediction.rule_id, None)
         visit = (state.tobytes(), int(action))
         if failed:
             visits = self._state_streaks[visit] = self._state_streaks.get(visit, 0) + 1
@@ -115,12 +118,9 @@ class NoveltyDetector:
         self.reset()
         return self._event(trigger, state, int(action), next_state, outcome, prediction)
 
-    def _event(self, trigger: NoveltyTrigger, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome, prediction: Any) -> NoveltyEvent:
+    def _event(self, trigger: NoveltyTrigger, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome, prediction: Prediction) -> NoveltyEvent:
         names = self.model.schema.names
-        if prediction is None:
-            predicted, predicted_outcome, rule_id, differing = None, None, None, ()
-        else:
-            predicted, predicted_outcome, rule_id = prediction.next_state, prediction.outcome, prediction.rule_id
-            differing = tuple(names[i] for i in self._base[predicted[self._base] != next_state[self._base]])
-            differing += tuple(f for f in OUTCOME_FIELDS if getattr(predicted_outcome, f) != getattr(outcome, f))
-        return NoveltyEvent(trigger, rule_id, state.copy(), action, predicted, next_state.copy(), predicted_outcome, outcome, differing, self.observations)
+        predicted = prediction.next_state
+        differing = tuple(names[i] for i in self._base[predicted[self._base] != next_state[self._base]])
+        differing += tuple(f for f in OUTCOME_FIELDS if getattr(prediction.outcome, f) != getattr(outcome, f))
+        return NoveltyEvent(trigger, prediction.rule_id, state.copy(), action, predicted, next_state.copy(), prediction.outcome, outcome, differing, self.observations)

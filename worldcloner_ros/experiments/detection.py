@@ -1,0 +1,141 @@
+"""Novelty detection on the real novelties: delay after injection, false detections before.
+
+Protocol per novelty env: learn a rule model from ``train_steps`` pre-novelty random-policy
+transitions, freeze it, then run a :class:`NoveltyDetector` over a fresh random-policy
+stream of ``pre_steps`` pre-novelty steps followed by up to ``post_steps`` post-novelty
+steps (injected by step count). Every event before the injection is a false detection (the
+detector resets and keeps watching); the first event after it gives the detection delay in
+real steps. Repeated over ``trials`` seeds. Run through ``scripts/measure_detection``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from worldcloner_ros.experiments.rule_accuracy import git_commit, random_transitions
+from worldcloner_ros.world_model import DEFAULT_N, NoveltyDetector, RuleModel
+
+NOVELTY_ENVS = ("NovGrid-DoorKeyChange-8x8-v0", "NovGrid-LavaProof-8x8-v0", "NovGrid-LavaHurts-8x8-v0")
+DEFAULT_TRAIN_STEPS = 200_000
+DEFAULT_PRE_STEPS = 100_000
+DEFAULT_POST_STEPS = 100_000
+DEFAULT_TRIALS = 3
+TRAIN_COPIES = 16
+#: Trial seeds are offset from the training seed so no deploy stream replays the training one.
+TRIAL_SEED_OFFSET = 1000
+
+
+@dataclass(frozen=True)
+class Trial:
+    seed: int
+    false_detections: int
+    delay: int | None  # real steps from injection to the first event; None: not detected
+    event: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class EnvDetection:
+    env_id: str
+    train_steps: int
+    num_rules: int
+    num_intervals: int
+    pre_steps: int
+    post_steps: int
+    n: int
+    trials: list[Trial]
+
+    @property
+    def false_detections(self) -> int:
+        return sum(t.false_detections for t in self.trials)
+
+    @property
+    def delays(self) -> list[int | None]:
+        return [t.delay for t in self.trials]
+
+    def to_json(self) -> dict[str, Any]:
+        detected = [d for d in self.delays if d is not None]
+        return asdict(self) | {
+            "false_detections_total": self.false_detections,
+            "pre_novelty_steps_watched": self.pre_steps * len(self.trials),
+            "detected_trials": len(detected),
+            "delay_median": float(np.median(detected)) if detected else None,
+            "delay_mean": float(np.mean(detected)) if detected else None,
+        }
+
+
+def learned_model(env_id: str, train_steps: int, seed: int) -> RuleModel:
+    """A rule model learned from pre-novelty random-policy transitions, then frozen."""
+    train = random_transitions(env_id, train_steps, seed, num_envs=TRAIN_COPIES)
+    model = RuleModel(train.schema)
+    model.update_batch(train.prior_states, train.actions, train.next_states, train.terminated, train.goal_reached)
+    model.learning = False
+    return model
+
+
+def run_trial(model: RuleModel, env_id: str, pre_steps: int, post_steps: int, seed: int, n: int) -> Trial:
+    """One deploy stream: count events before ``pre_steps``, time the first one after."""
+    stream = random_transitions(env_id, pre_steps + post_steps, seed, novelty_step=pre_steps)
+    detector = NoveltyDetector(model, n=n)
+    false_detections = 0
+    for i, outcome in enumerate(stream.outcomes()):
+        event = detector.observe(stream.prior_states[i], int(stream.actions[i]), stream.next_states[i], outcome)
+        if event is None:
+            continue
+        if not stream.novelty[i]:
+            false_detections += 1
+            continue
+        return Trial(seed, false_detections, i - pre_steps + 1, event.to_json(model.schema))
+    return Trial(seed, false_detections, None, None)
+
+
+def measure(env_id: str, train_steps: int, pre_steps: int, post_steps: int, trials: int, seed: int, n: int = DEFAULT_N) -> EnvDetection:
+    model = learned_model(env_id, train_steps, seed)
+    results = [run_trial(model, env_id, pre_steps, post_steps, seed + TRIAL_SEED_OFFSET + k, n) for k in range(trials)]
+    return EnvDetection(env_id, train_steps, len(model), model.num_intervals, pre_steps, post_steps, n, results)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="scripts/measure_detection", description="Detection delay (real steps after injection) and false detections (before it) of the NoveltyDetector on each real novelty, random policy, model learned pre-novelty. Writes a JSON with seed and git commit.")
+    parser.add_argument("--envs", nargs="+", default=list(NOVELTY_ENVS), choices=NOVELTY_ENVS, help="novelty envs (default: all three)")
+    parser.add_argument("--train-steps", type=int, default=DEFAULT_TRAIN_STEPS, help="pre-novelty transitions the model learns from (default %(default)s)")
+    parser.add_argument("--pre-steps", type=int, default=DEFAULT_PRE_STEPS, help="pre-novelty steps watched per trial for false detections (default %(default)s)")
+    parser.add_argument("--post-steps", type=int, default=DEFAULT_POST_STEPS, help="post-novelty steps allowed per trial before 'not detected' (default %(default)s)")
+    parser.add_argument("--trials", type=int, default=DEFAULT_TRIALS, help="deploy streams per env (default %(default)s)")
+    parser.add_argument("--n", type=int, default=DEFAULT_N, help="detector sensitivity n (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the training stream; trials use seed+1000+k (default %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("results/detection.json"), help="results JSON (default %(default)s)")
+    args = parser.parse_args(argv)
+    if min(args.train_steps, args.pre_steps, args.post_steps, args.trials, args.n) < 1:
+        parser.error("--train-steps, --pre-steps, --post-steps, --trials and --n must be positive")
+    started = time.time()
+    results = []
+    for env_id in args.envs:
+        r = measure(env_id, args.train_steps, args.pre_steps, args.post_steps, args.trials, args.seed, args.n)
+        results.append(r)
+        print(f"{env_id}: {r.num_rules} rules / {r.num_intervals} AABIs from {r.train_steps:,} steps; false detections {r.false_detections} over {r.pre_steps * len(r.trials):,} pre-novelty steps; delays {r.delays}", flush=True)
+        for t in r.trials:
+            if t.event is not None:
+                print(f"    seed {t.seed}: {t.event['trigger']} rule {t.event['rule_id']} action {t.event['action']}: {t.event['differing_features']}")
+    report = {
+        "schema": "detection_results/1",
+        "seed": args.seed,
+        "git_commit": git_commit(),
+        "policy": "uniform random",
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "wall_s": round(time.time() - started, 1),
+        "envs": [r.to_json() for r in results],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
