@@ -74,7 +74,7 @@ def test_imagined_agrees_with_real_doorkey():
     # Random layouts: rare state-action pairs stay unseen by a random walk (measured: ~3% of
     # steps); every covered step must agree exactly.
     model = learned_model("NovGrid-DoorKeyChange-8x8-v0", steps=3000, seed=5, post_novelty=False)
-    compared, uncovered = compare_trajectories("NovGrid-DoorKeyChange-8x8-v0", model, seed=21, post_novelty=False, episodes=3)
+    compared, uncovered = compare_trajectories("NovGrid-DoorKeyChange-8x8-v0", model, seed=21, post_novelty=False, episodes=4)
     assert compared > 1000 and uncovered <= 0.05 * (compared + uncovered)
 
 
