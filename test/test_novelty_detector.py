@@ -5,7 +5,7 @@ import pytest
 
 from worldcloner_ros.envs import Feature, FeatureKind, FeatureSchema, Outcome
 from worldcloner_ros.envs.features import DIRECTIONS
-from worldcloner_ros.experiments.rule_accuracy import random_transitions
+from worldcloner_ros.experiments.detection import measure
 from worldcloner_ros.world_model import NoveltyDetector, NoveltyTrigger, RuleModel
 
 FORWARD, LEFT = 2, 0
@@ -93,21 +93,13 @@ def test_bad_n_is_refused(n: object) -> None:
         NoveltyDetector(frozen_forward_model(), n=n)
 
 
-def test_lava_proof_novelty_is_detected_and_characterised() -> None:
+@pytest.mark.parametrize("env_id", ["NovGrid-LavaProof-8x8-v0", "NovGrid-LavaHurts-8x8-v0"])
+def test_lava_novelties_are_detected_and_characterised(env_id: str) -> None:
     """A model learned pre-novelty stays silent pre-novelty and names the change after it."""
-    env_id = "NovGrid-LavaProof-8x8-v0"
-    train = random_transitions(env_id, 4000, seed=11)
-    model = RuleModel(train.schema)
-    model.update_batch(train.prior_states, train.actions, train.next_states, train.terminated, train.goal_reached)
-    model.learning = False
-    deploy = random_transitions(env_id, 6000, seed=12, novelty_step=3000)
-    detector = NoveltyDetector(model)
-    events = []
-    for i, outcome in enumerate(deploy.outcomes()):
-        event = detector.observe(deploy.prior_states[i], int(deploy.actions[i]), deploy.next_states[i], outcome)
-        if event is not None:
-            events.append((i, event))
-    assert events, "the harmless lava was never detected"
-    first_step, first = events[0]
-    assert deploy.novelty[first_step], "false detection before the novelty"
-    assert "terminated" in first.differing_features and first.predicted_outcome.terminated and not first.observed_outcome.terminated
+    result = measure(env_id, train_steps=4000, pre_steps=3000, post_steps=5000, trials=1, seed=11)
+    (trial,) = result.trials
+    assert trial.false_detections == 0 and trial.false_events == []
+    assert trial.delay is not None and 0 < trial.delay <= 5000
+    assert trial.event["action"] == "forward" and "terminated" in trial.event["differing_features"]
+    summary = result.to_json()
+    assert summary["detected_trials"] == 1 and summary["pre_novelty_steps_watched"] == 3000

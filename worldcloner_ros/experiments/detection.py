@@ -28,6 +28,7 @@ DEFAULT_PRE_STEPS = 100_000
 DEFAULT_POST_STEPS = 100_000
 DEFAULT_TRIALS = 3
 TRAIN_COPIES = 16
+FALSE_EVENTS_KEPT = 5
 #: Trial seeds are offset from the training seed so no deploy stream replays the training one.
 TRIAL_SEED_OFFSET = 1000
 
@@ -38,6 +39,7 @@ class Trial:
     false_detections: int
     delay: int | None  # real steps from injection to the first event; None: not detected
     event: dict[str, Any] | None
+    false_events: list[dict[str, Any]]  # the first few events before the injection, for diagnosis
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,7 @@ def run_trial(model: RuleModel, env_id: str, pre_steps: int, post_steps: int, se
     """One deploy stream: count events before ``pre_steps``, time the first one after."""
     stream = random_transitions(env_id, pre_steps + post_steps, seed, novelty_step=pre_steps)
     detector = NoveltyDetector(model, n=n)
+    false_events: list[dict[str, Any]] = []
     false_detections = 0
     for i, outcome in enumerate(stream.outcomes()):
         event = detector.observe(stream.prior_states[i], int(stream.actions[i]), stream.next_states[i], outcome)
@@ -90,9 +93,11 @@ def run_trial(model: RuleModel, env_id: str, pre_steps: int, post_steps: int, se
             continue
         if not stream.novelty[i]:
             false_detections += 1
+            if len(false_events) < FALSE_EVENTS_KEPT:
+                false_events.append(event.to_json(model.schema) | {"step": i})
             continue
-        return Trial(seed, false_detections, i - pre_steps + 1, event.to_json(model.schema))
-    return Trial(seed, false_detections, None, None)
+        return Trial(seed, false_detections, i - pre_steps + 1, event.to_json(model.schema), false_events)
+    return Trial(seed, false_detections, None, None, false_events)
 
 
 def measure(env_id: str, train_steps: int, pre_steps: int, post_steps: int, trials: int, seed: int, n: int = DEFAULT_N) -> EnvDetection:

@@ -171,15 +171,25 @@ def plot_curves(curves: Sequence[AccuracyCurve], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for c in curves:
-        ax.plot(c.train_steps, c.error, label=f"{c.env_id} (seed {c.seed})")
-    ax.set_xlabel("rule learner training steps (random policy)")
-    ax.set_ylabel(f"mean 1-step prediction error ({EVAL_STEPS} fresh steps)")
-    ax.set_title("WorldCloner rule learner accuracy (paper Figure 5 protocol)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    env_ids = list(dict.fromkeys(c.env_id for c in curves))
+    cols = min(2, len(env_ids))
+    rows = -(-len(env_ids) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 3.2 * rows), squeeze=False, sharex=True)
+    for ax, env_id in zip(axes.flat, env_ids):
+        for c in curves:
+            if c.env_id == env_id:
+                ax.plot(c.train_steps, c.error, label=f"seed {c.seed}", linewidth=1)
+        ax.set_title(env_id, fontsize=9)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("rule learner training steps (random policy)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel(f"1-step error ({EVAL_STEPS} fresh steps)")
+    for ax in list(axes.flat)[len(env_ids):]:
+        ax.set_visible(False)
+    fig.suptitle("WorldCloner rule learner accuracy (paper Figure 5 protocol)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -212,6 +212,7 @@ class RuleModel:
         self._index = [_ActionIndex(self.space) for _ in range(num_actions)]
         self._memo: dict[tuple[bytes, int], tuple[PreconditionBox, int]] = {}  # (state, action) -> (AABI, version)
         self._effects: dict[bytes, Effect] = {}  # interned effects by their packed row
+        self._no_change_results: dict[int, UpdateResult] = {}  # immutable, shared per rule
         self._effect_arrays: dict[Effect, tuple[np.ndarray, np.ndarray]] = {}
         self._compiled: _Compiled | None = None
         base = list(self.space.base)
@@ -396,12 +397,16 @@ class RuleModel:
     def _no_change(self, box: PreconditionBox, effect: Effect) -> UpdateResult:
         """Case 1: the AABI holding s belongs to a rule with the observed effect."""
         rule = box.rule
-        before = rule.effect if rule.is_stochastic else None
+        counts = rule.counts
+        before = rule.effect if len(counts) > 1 else None
         box.counts[effect] = box.counts.get(effect, 0) + 1
-        rule.counts[effect] += 1
+        counts[effect] += 1
         if before is not None and rule.effect != before:
             self._changed()  # the most likely effect flipped: compiled predictions are stale
-        return UpdateResult(UpdateCase.NO_CHANGE, rule.id)
+        result = self._no_change_results.get(rule.id)
+        if result is None:
+            result = self._no_change_results[rule.id] = UpdateResult(UpdateCase.NO_CHANGE, rule.id)
+        return result
 
     def _create(self, s: list[int], action: int, effect: Effect) -> UpdateResult:
         """Case 2: a point AABI for s, in the rule of this action and effect (new if none)."""
