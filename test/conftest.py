@@ -9,10 +9,7 @@ there are no fixed sleeps.
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import time
-import zlib
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -20,74 +17,10 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # before any rclpy.init, always
 
-REPO = Path(__file__).resolve().parents[1]
-EXECUTABLES = REPO / "install" / "worldcloner_ros" / "lib" / "worldcloner_ros"
+from worldcloner_ros.nodes.launcher import NodeProcess, executable_path, private_domain_id  # noqa: E402
+
 #: Seconds to wait for a node to come up, a reply or a message (generous: CI machines are slow).
 WAIT_S = 60.0
-#: Seconds a node gets to exit after SIGINT before it is killed.
-STOP_S = 15.0
-#: ROS domain ids used by the tests: 1..DOMAIN_SPAN.
-DOMAIN_SPAN = 100
-
-
-def module_domain_id(module_name: str) -> int:
-    """A domain id in 1..DOMAIN_SPAN from the pid and the module, never the run's own."""
-    run_domain = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
-    domain = (os.getpid() + zlib.crc32(module_name.encode())) % DOMAIN_SPAN + 1
-    return domain % DOMAIN_SPAN + 1 if domain == run_domain else domain
-
-
-class NodeProcess:
-    """One node executable run as a subprocess; output goes to a log file (never a pipe that
-    could fill up and block the node)."""
-
-    def __init__(self, executable: str, params: dict[str, Any], domain_id: int, log_dir: Path) -> None:
-        self.executable = executable
-        self.params = params
-        self.domain_id = domain_id
-        self.log_path = log_dir / f"{executable}.log"
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> "NodeProcess":
-        args = [str(EXECUTABLES / self.executable), "--ros-args"]
-        for key, value in self.params.items():
-            args += ["-p", f"{key}:={_param_text(value)}"]
-        env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-        log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
-        log.close()
-        return self
-
-    @property
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stop(self) -> int | None:
-        """SIGINT, then kill if it does not exit in time; the exit code (None if never started)."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=STOP_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
-
-    def kill9(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait()
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-
-def _param_text(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return str(value)
 
 
 class Inbox(list):
@@ -131,7 +64,7 @@ class RosClient:
                 return value
             for proc in procs:
                 if not proc.alive:
-                    pytest.fail(f"{proc.executable} exited ({proc.proc.returncode}) while waiting for {what}:\n{proc.log()[-4000:]}")
+                    pytest.fail(f"{proc.executable} exited ({proc.returncode}) while waiting for {what}:\n{proc.log()[-4000:]}")
             if time.monotonic() > deadline:
                 logs = "\n".join(f"--- {p.executable}\n{p.log()[-3000:]}" for p in procs)
                 pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}\n{logs}")
@@ -171,7 +104,7 @@ class RosClient:
 
 @pytest.fixture(scope="module")
 def ros_domain(request: pytest.FixtureRequest) -> int:
-    return module_domain_id(request.module.__name__)
+    return private_domain_id(request.module.__name__)
 
 
 @pytest.fixture(scope="module")
@@ -185,8 +118,7 @@ def ros_client(ros_domain: int) -> Iterator[RosClient]:
 def node_factory(ros_domain: int, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., NodeProcess]]:
     """``start(executable, **params)`` starts a node in this module's domain; all are stopped
     (SIGINT, then kill) when the module ends."""
-    if not (EXECUTABLES / "env_node").exists():
-        pytest.fail(f"node executables missing under {EXECUTABLES}: run scripts/setup (colcon build)")
+    executable_path("env_node")  # fails with what to do when the colcon install is missing
     log_dir = tmp_path_factory.mktemp("node_logs")
     started: list[NodeProcess] = []
 

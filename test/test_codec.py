@@ -126,7 +126,9 @@ def test_array_encoding_round_trips_and_checks_dtype_shape_and_length() -> None:
         with pytest.raises(WireError, match=message):
             decode_array(obj, "x", dtype, shape)
     with pytest.raises(WireError, match="bytes do not fill"):
-        decode_array({**obj, "data": obj["data"][:-8]}, "x", "int32", (2, 3, 4))
+        decode_array(obj[:-8], "x", "int32", (2, 3, 4))
+    assert decode_array(encode_array(np.zeros((0, 3), np.uint8)), "x", "uint8", (0, 3)).shape == (0, 3)
+    assert decode_array(encode_array(np.float32(2.5)), "x", "float32", ()) == np.float32(2.5)
 
 
 def _mutations(text: str, schema_lows: np.ndarray) -> list[tuple[str, str]]:
@@ -134,10 +136,11 @@ def _mutations(text: str, schema_lows: np.ndarray) -> list[tuple[str, str]]:
     payload = json.loads(text)
     out = []
     wrong_shape = dict(payload)
-    wrong_shape["obs"] = {**payload["obs"], "shape": [NUM_ENVS, 7, 7]}
+    dtype, _, data = payload["obs"].split(":")
+    wrong_shape["obs"] = f"{dtype}:{NUM_ENVS}x7x7:{data}"
     out.append((json.dumps(wrong_shape), "obs: shape"))
     bad_state = dict(payload)
-    states = np.frombuffer(__import__("base64").b64decode(payload["prior_states"]["data"]), "<i4").reshape(payload["prior_states"]["shape"]).copy()
+    states = decode_array(payload["prior_states"], "prior_states", "int32", (NUM_ENVS, None)).copy()
     states[0, 0] = schema_lows[0] - 1
     bad_state["prior_states"] = encode_array(states.astype(np.int32))
     out.append((json.dumps(bad_state), r"prior_states\[0\]\[0\]: value -1 outside"))

@@ -32,6 +32,8 @@ DETECT_WITHIN = 1000
 FAST = {"diagnostics_period_s": 0.1}
 #: Tries of an idempotent service call (a killed server's endpoint lingers in discovery).
 CALL_ATTEMPTS = 6
+#: Batches between waits for the rule model to catch up (its reader keeps the last 100).
+PACE = 50
 
 
 @pytest.fixture(scope="module")
@@ -48,24 +50,30 @@ def system(node_factory, ros_client, tmp_path_factory):
     driver.reset()
     out["twin"].reset()  # env_node reset once at start-up; the service call was its second
     out["twin"].reset()
-    out["warmup"] = _join_loop(out, ros_client)
+    out["client"], out["driven"] = ros_client, 0
+    _join_loop(out, ros_client)
     return out
 
 
-def _join_loop(system, client) -> int:
-    """One step, repeated until rule_model_node has it (discovery matched it): batches it saw."""
-    _drive(system, 1)
+def _join_loop(system, client) -> None:
+    """One step, repeated until rule_model_node has it (discovery matched it); from then on
+    it sees every batch: ``driven - joined_before`` of them."""
+    _drive(system, 1, pace=False)
     system["driver"].repeat_until(lambda: _status(client, system, learning=True)["transitions_seen"] > 0)
-    return 1
+    system["joined_before"] = system["driven"] - 1
 
 
-def _drive(system, batches: int) -> list:
+def _drive(system, batches: int, pace: bool = True) -> list:
+    """Step ``batches`` lockstep batches and the twin in-process env: [(batch, twin step)].
+    ``pace``: every PACE batches wait until the rule model caught up, as a policy's pace would."""
     driver, rng, twin = system["driver"], system["rng"], system["twin"]
     out = []
-    for _ in range(batches):
+    for i in range(1, batches + 1):
         actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
-        out.append(driver.step(actions))
-        twin.step(actions)
+        out.append((driver.step(actions), twin.step(actions)))
+        system["driven"] += 1
+        if pace and (i % PACE == 0 or i == batches):
+            _wait_rule_model_batches(system, system["client"], system["driven"] - system["joined_before"])
     return out
 
 
@@ -82,11 +90,7 @@ def _dump(client, system) -> dict:
 
 
 def test_lockstep_over_ros_equals_the_in_process_env(system, ros_client) -> None:
-    rng = np.random.default_rng(SEED + 1)
-    for _ in range(20):
-        actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
-        batch = system["driver"].step(actions)
-        step = system["twin"].step(actions)
+    for batch, step in _drive(system, 20):
         np.testing.assert_array_equal(batch.next_states, step.next_states)
         np.testing.assert_array_equal(batch.obs, step.obs)
         np.testing.assert_array_equal(batch.rewards, step.rewards)
@@ -100,12 +104,10 @@ def _wait_rule_model_batches(system, client, batches: int) -> None:
 
 
 def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros_client) -> None:
-    _drive(system, LEARN_BATCHES)
-    driven = system["warmup"] + 20 + LEARN_BATCHES
-    _wait_rule_model_batches(system, ros_client, driven)  # once it joined: nothing lost, nothing twice
+    _drive(system, LEARN_BATCHES)  # paced: once it joined, nothing lost, nothing twice
     frozen = _status(ros_client, system, learning=False)
     assert not frozen["learning"] and frozen["num_rules"] > 0
-    assert frozen["transitions_seen"] == driven * NUM_ENVS
+    assert frozen["transitions_seen"] == (system["driven"] - system["joined_before"]) * NUM_ENVS
     _drive(system, WATCH_BATCHES)
     assert not system["novelty"], f"false detection before injection: {system['novelty'][0].data}"
 
@@ -114,7 +116,7 @@ def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros
     assert injection["novelty_injected"] and not injection["already_injected"]
     system["twin"].inject_novelty()
     for batches in range(1, DETECT_WITHIN + 1):
-        batch = _drive(system, 1)[0]
+        batch, _ = _drive(system, 1, pace=False)[0]
         assert batch.novelty_injected
         if system["novelty"]:
             break
@@ -149,7 +151,7 @@ def test_kill_9_restart_restores_the_rules_and_the_loop_continues(system, ros_cl
     _status(ros_client, system, learning=True)  # forces a save; the file now equals the live rules
     before = _dump(ros_client, system)
     system["rules"].kill9()
-    _drive(system, 30)  # env_node carries on without it
+    _drive(system, 30, pace=False)  # env_node carries on without it
     on_disk = RuleModel.load(system["state_file"]).to_json()
     assert on_disk == before
     restarted = node_factory("rule_model_node", **system["rules"].params)

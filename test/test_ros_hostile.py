@@ -18,7 +18,7 @@ from std_srvs.srv import SetBool
 
 from conftest import LockstepDriver, latest_counters
 from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import NUM_ACTIONS, default_codec
+from worldcloner_ros.nodes.codec import NUM_ACTIONS, decode_array, default_codec, encode_array
 
 pytestmark = pytest.mark.ros
 
@@ -132,16 +132,19 @@ def _mutated(template: dict, draw) -> str:
         payload["schema"] = draw(st.sampled_from(["transition_batch/0", "transition_batch/2", "action_batch/1"]))
     elif kind == 2:  # an array whose bytes do not fill its shape
         name = draw(st.sampled_from(["prior_states", "next_states", "obs", "rewards"]))
-        raw = base64.b64decode(payload[name]["data"])
-        payload[name]["data"] = base64.b64encode(raw[: draw(st.integers(0, len(raw) - 1))]).decode()
+        head, _, data = payload[name].rpartition(":")
+        raw = base64.b64decode(data)
+        payload[name] = f"{head}:{base64.b64encode(raw[: draw(st.integers(0, len(raw) - 1))]).decode()}"
     elif kind == 3:  # a state value outside its feature's domain
-        states = np.frombuffer(base64.b64decode(payload["next_states"]["data"]), "<i4").copy()
-        states[draw(st.integers(0, states.size - 1))] = draw(st.sampled_from([-1, 9, 1000, -(2**31)]))
-        payload["next_states"]["data"] = base64.b64encode(states.astype("<i4").tobytes()).decode()
+        states = decode_array(payload["next_states"], "next_states", "int32", (NUM_ENVS, None)).copy()
+        states.flat[draw(st.integers(0, states.size - 1))] = draw(st.sampled_from([-1, 9, 1000, -(2**31)]))
+        payload["next_states"] = encode_array(states)
     elif kind == 4:  # batch size disagreeing between fields
-        payload["obs"]["shape"] = [NUM_ENVS + draw(st.integers(1, 3)), 7, 7, 3]
+        dtype, _, data = payload["obs"].split(":")
+        payload["obs"] = f"{dtype}:{NUM_ENVS + draw(st.integers(1, 3))}x7x7x3:{data}"
     elif kind == 5:
-        payload["actions"]["dtype"] = draw(st.sampled_from(["float32", "uint8", "int64"]))
+        _, shape, data = payload["actions"].split(":")
+        payload["actions"] = f"{draw(st.sampled_from(['float32', 'uint8', 'int64']))}:{shape}:{data}"
     else:
         payload.pop(draw(st.sampled_from(sorted(payload))))
     return json.dumps(payload)

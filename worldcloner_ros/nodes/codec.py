@@ -3,9 +3,9 @@
 Each payload is a JSON object in a ``std_msgs/String`` (or a service reply's ``message``) that
 carries ``"schema": "<name>/<version>"`` and validates against
 ``msg_schemas/<name>.schema.json`` on encode and on decode. Numeric arrays travel as
-base64 of their little-endian bytes (see ``common.schema.json``): a 32-copy transition batch is
-then ~15 KB and validates in well under a millisecond, where nested integer lists would cost
-thousands of per-item checks. Nodes never build or parse JSON themselves.
+one string each, dtype, shape and base64 of the little-endian bytes (see
+``common.schema.json``): a 32-copy transition batch is then ~14 KB and validates with one
+pattern check per array, where nested integer lists would cost thousands of per-item checks. Nodes never build or parse JSON themselves.
 
 A rejected payload raises :class:`WireError` whose ``kind`` is what the diagnostics count and
 whose message names the schema, the field and what was expected.
@@ -154,23 +154,29 @@ def _short(text: str, limit: int = 200) -> str:
 # -- numeric arrays ---------------------------------------------------------------------------
 
 
-def encode_array(array: np.ndarray) -> dict[str, Any]:
-    """``{"dtype", "shape", "data"}`` with the little-endian bytes in base64."""
-    array = np.ascontiguousarray(array)
-    little = array.astype(array.dtype.newbyteorder("<"), copy=False)
-    return {"dtype": array.dtype.name, "shape": list(array.shape), "data": base64.b64encode(little.tobytes()).decode("ascii")}
+#: Separator of dtype, shape and data in an encoded array; ``x`` separates dimensions.
+_ARRAY_SEP, _DIM_SEP = ":", "x"
 
 
-def decode_array(obj: Mapping[str, Any], where: str, dtype: str, shape: Sequence[int | None]) -> np.ndarray:
-    """The array in ``obj``, checked to be ``dtype`` with ``shape`` (``None`` = any length)."""
-    if obj["dtype"] != dtype:
-        raise WireError(RejectKind.CONTENT, f"{where}: dtype {obj['dtype']!r}, expected {dtype!r}")
-    got = tuple(obj["shape"])
+def encode_array(array: np.ndarray) -> str:
+    """``"<dtype>:<d0>x<d1>...:<base64>"`` of the little-endian bytes (``common.schema.json``)."""
+    array = np.asarray(array)
+    little = array.astype(array.dtype.newbyteorder("<"), copy=False)  # tobytes() is C order
+    shape = _DIM_SEP.join(str(d) for d in array.shape)
+    return f"{array.dtype.name}{_ARRAY_SEP}{shape}{_ARRAY_SEP}{base64.b64encode(little.tobytes()).decode('ascii')}"
+
+
+def decode_array(text: str, where: str, dtype: str, shape: Sequence[int | None]) -> np.ndarray:
+    """The array in ``text``, checked to be ``dtype`` with ``shape`` (``None`` = any length)."""
+    got_dtype, got_shape, data = text.split(_ARRAY_SEP)
+    if got_dtype != dtype:
+        raise WireError(RejectKind.CONTENT, f"{where}: dtype {got_dtype!r}, expected {dtype!r}")
+    got = array_shape(text)
     if len(got) != len(shape) or any(want is not None and g != want for g, want in zip(got, shape)):
         want_text = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise WireError(RejectKind.CONTENT, f"{where}: shape {got}, expected {want_text}")
     try:
-        raw = base64.b64decode(obj["data"], validate=True)
+        raw = base64.b64decode(data, validate=True)
     except ValueError as exc:
         raise WireError(RejectKind.CONTENT, f"{where}: bad base64 ({exc})") from None
     np_dtype = np.dtype(dtype).newbyteorder("<")
@@ -180,6 +186,12 @@ def decode_array(obj: Mapping[str, Any], where: str, dtype: str, shape: Sequence
     if dtype == "float32" and not np.all(np.isfinite(array)):
         raise WireError(RejectKind.CONTENT, f"{where}: non-finite value")
     return array
+
+
+def array_shape(text: str) -> tuple[int, ...]:
+    """The shape an encoded array declares (its text already matched the schema pattern)."""
+    dims = text.split(_ARRAY_SEP, 2)[1]
+    return tuple(int(d) for d in dims.split(_DIM_SEP)) if dims else ()
 
 
 # -- the payloads -----------------------------------------------------------------------------
@@ -320,7 +332,8 @@ class TransitionBatch:
     @classmethod
     def from_wire(cls, codec: Codec, text: str, expect: Expectation) -> "TransitionBatch":
         payload = codec.decode(cls.NAME, text)
-        num_envs = int(payload["actions"]["shape"][0]) if payload["actions"]["shape"] else -1
+        actions_shape = array_shape(payload["actions"])
+        num_envs = actions_shape[0] if actions_shape else -1
         expect.check_env(cls.NAME, payload["env_id"], num_envs)
         arrays: dict[str, np.ndarray] = {}
         for name, dtype, tail in _TRANSITION_ARRAYS:

@@ -1,0 +1,100 @@
+"""Start the node executables as separate processes, the way the main job, the benchmark and
+the tests do without ``ros2 launch``: loopback-only discovery, a private domain id, output to
+a log file, and a clean stop (SIGINT, then kill if it does not exit in time)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import zlib
+from pathlib import Path
+from typing import Any, Mapping
+
+#: Package whose executables these are.
+PACKAGE = "worldcloner_ros"
+#: ROS domain ids handed out here: 1..DOMAIN_SPAN.
+DOMAIN_SPAN = 100
+#: Seconds a node gets to exit after SIGINT before it is killed.
+STOP_TIMEOUT_S = 15.0
+
+
+def repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def executable_path(name: str) -> Path:
+    """``lib/worldcloner_ros/<name>`` of the colcon install (what ``ros2 run`` would start)."""
+    path = repo_root() / "install" / PACKAGE / "lib" / PACKAGE / name
+    if not path.exists():
+        raise FileNotFoundError(f"node executable {path} missing: run scripts/setup (colcon build) first")
+    return path
+
+
+def private_domain_id(tag: str) -> int:
+    """A domain id in 1..DOMAIN_SPAN from the pid and ``tag``, never the caller's own."""
+    own = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    domain = (os.getpid() + zlib.crc32(tag.encode())) % DOMAIN_SPAN + 1
+    return domain % DOMAIN_SPAN + 1 if domain == own else domain
+
+
+def ros_environment(domain_id: int) -> dict[str, str]:
+    """This process's environment with loopback discovery and ``domain_id`` forced."""
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+
+
+def _param_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+class NodeProcess:
+    """One node executable run as a subprocess. Output goes to a log file, never to a pipe
+    that could fill up and block the node."""
+
+    def __init__(self, executable: str, params: Mapping[str, Any], domain_id: int, log_dir: Path) -> None:
+        self.executable = executable
+        self.params = dict(params)
+        self.domain_id = domain_id
+        self.log_path = Path(log_dir) / f"{executable}.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> "NodeProcess":
+        args = [str(executable_path(self.executable)), "--ros-args"]
+        for key, value in self.params.items():
+            args += ["-p", f"{key}:={_param_text(value)}"]
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=ros_environment(self.domain_id), cwd=repo_root())
+        return self
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> int | None:
+        """SIGINT, then kill if it does not exit within ``timeout``; the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+    def kill9(self) -> None:
+        """SIGKILL: the crash a node must survive (its peers carry on, its state file stays)."""
+        if self.proc is not None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait()
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
