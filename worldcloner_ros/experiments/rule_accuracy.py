@@ -91,13 +91,17 @@ def random_transitions(env_id: str, steps: int, seed: int, num_envs: int = 1, no
     )
 
 
-def prediction_errors(model: RuleModel, stream: TransitionStream) -> np.ndarray:
-    """(T,) bool: where the model's most likely prediction does not explain the transition."""
+def prediction_errors(model: RuleModel, stream: TransitionStream, uncovered_as_no_change: bool = False) -> np.ndarray:
+    """(T,) bool: where the model's most likely prediction does not explain the transition.
+
+    Where no rule applies the prediction is an error, unless ``uncovered_as_no_change``:
+    then it is "nothing changes" (a common imagined-env default), right for no-op actions.
+    """
     pred = model.predict_batch(stream.prior_states, stream.actions)
     base = np.asarray(model.space.base)
     same = np.all(pred.next_states[:, base] == stream.next_states[:, base], axis=1)
     same &= (pred.terminated == stream.terminated) & (pred.goal_reached == stream.goal_reached)
-    return ~(pred.covered & same)
+    return ~same if uncovered_as_no_change else ~(pred.covered & same)
 
 
 @dataclass(frozen=True)
@@ -106,16 +110,13 @@ class AccuracyCurve:
     seed: int
     train_steps: np.ndarray  # (K,) training steps seen at each evaluation
     error: np.ndarray  # (K,) mean 1-step prediction error on the fresh evaluation stream
+    error_no_change_default: np.ndarray  # (K,) the same with "nothing changes" where no rule applies
     num_rules: np.ndarray  # (K,)
     num_intervals: np.ndarray  # (K,)
 
     def steps_to(self, threshold: float = 0.0) -> int | None:
         """First evaluation point from which the error stays <= threshold to the end; None if never."""
-        above = np.flatnonzero(self.error > threshold)
-        if len(above) == 0:
-            return int(self.train_steps[0])
-        last = above[-1]
-        return None if last + 1 >= len(self.error) else int(self.train_steps[last + 1])
+        return _steps_to(self.train_steps, self.error, threshold)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -125,9 +126,19 @@ class AccuracyCurve:
             "steps_to_zero_error": self.steps_to(0.0),
             "steps_to_near_perfect": self.steps_to(NEAR_PERFECT),
             "final_error": float(self.error[-1]),
+            "final_error_no_change_default": float(self.error_no_change_default[-1]),
+            "steps_to_zero_error_no_change_default": _steps_to(self.train_steps, self.error_no_change_default, 0.0),
             "num_rules": int(self.num_rules[-1]),
             "num_intervals": int(self.num_intervals[-1]),
         }
+
+
+def _steps_to(steps: np.ndarray, error: np.ndarray, threshold: float) -> int | None:
+    above = np.flatnonzero(error > threshold)
+    if len(above) == 0:
+        return int(steps[0])
+    last = above[-1]
+    return None if last + 1 >= len(error) else int(steps[last + 1])
 
 
 def accuracy_curve(env_id: str, train_steps: int, seed: int, eval_every: int = EVAL_EVERY, eval_steps: int = EVAL_STEPS) -> AccuracyCurve:
@@ -135,16 +146,17 @@ def accuracy_curve(env_id: str, train_steps: int, seed: int, eval_every: int = E
     train = random_transitions(env_id, train_steps, seed)
     model = RuleModel(train.schema)
     outcomes = train.outcomes()
-    points, errors, rules, intervals = [], [], [], []
+    points, errors, defaults, rules, intervals = [], [], [], [], []
     for i in range(train_steps):
         model.update(train.prior_states[i], int(train.actions[i]), train.next_states[i], outcomes[i])
         if (i + 1) % eval_every == 0:
             points.append(i + 1)
             evaluation = random_transitions(env_id, eval_steps, seed + EVAL_SEED_OFFSET + i, num_envs=EVAL_COPIES)
             errors.append(float(prediction_errors(model, evaluation).mean()))
+            defaults.append(float(prediction_errors(model, evaluation, uncovered_as_no_change=True).mean()))
             rules.append(len(model))
             intervals.append(model.num_intervals)
-    return AccuracyCurve(env_id, seed, np.array(points), np.array(errors), np.array(rules), np.array(intervals))
+    return AccuracyCurve(env_id, seed, np.array(points), np.array(errors), np.array(defaults), np.array(rules), np.array(intervals))
 
 
 def git_commit() -> str:
@@ -159,10 +171,10 @@ def write_csv(curves: Sequence[AccuracyCurve], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["env_id", "seed", "train_steps", "error", "num_rules", "num_intervals"])
+        writer.writerow(["env_id", "seed", "train_steps", "error", "error_no_change_default", "num_rules", "num_intervals"])
         for c in curves:
-            for row in zip(c.train_steps, c.error, c.num_rules, c.num_intervals):
-                writer.writerow([c.env_id, c.seed, int(row[0]), f"{row[1]:.6f}", int(row[2]), int(row[3])])
+            for row in zip(c.train_steps, c.error, c.error_no_change_default, c.num_rules, c.num_intervals):
+                writer.writerow([c.env_id, c.seed, int(row[0]), f"{row[1]:.6f}", f"{row[2]:.6f}", int(row[3]), int(row[4])])
 
 
 def plot_curves(curves: Sequence[AccuracyCurve], path: Path) -> None:
@@ -178,8 +190,9 @@ def plot_curves(curves: Sequence[AccuracyCurve], path: Path) -> None:
     for ax, env_id in zip(axes.flat, env_ids):
         for c in curves:
             if c.env_id == env_id:
-                ax.plot(c.train_steps, c.error, label=f"seed {c.seed}", linewidth=1)
-        ax.set_title(env_id, fontsize=9)
+                line, = ax.plot(c.train_steps, c.error, label=f"seed {c.seed}", linewidth=1)
+                ax.plot(c.train_steps, c.error_no_change_default, color=line.get_color(), linewidth=0.8, linestyle=":")
+        ax.set_title(f"{env_id} (dotted: no rule = no change)", fontsize=9)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -214,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             curve = accuracy_curve(env_id, args.train_steps, seed, args.eval_every, args.eval_steps)
             curves.append(curve)
             s = curve.summary()
-            print(f"{env_id} seed {seed}: zero error from {s['steps_to_zero_error']} steps, <= {NEAR_PERFECT:.0%} from {s['steps_to_near_perfect']} steps; final error {s['final_error']:.4f}, {s['num_rules']} rules / {s['num_intervals']} AABIs", flush=True)
+            print(f"{env_id} seed {seed}: zero error from {s['steps_to_zero_error']} steps, <= {NEAR_PERFECT:.0%} from {s['steps_to_near_perfect']} steps; final error {s['final_error']:.4f} ({s['final_error_no_change_default']:.4f} with no rule = no change), {s['num_rules']} rules / {s['num_intervals']} AABIs", flush=True)
     write_csv(curves, args.out_prefix.with_suffix(".csv"))
     plot_curves(curves, args.out_prefix.with_suffix(".png"))
     report = {
