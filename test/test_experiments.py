@@ -54,3 +54,18 @@ def test_unknown_names_are_clear_errors():
         env_id("LavaWarm")
     with pytest.raises(ValueError, match="unknown setting"):
         setting("fastest")
+
+
+@pytest.mark.parametrize("main", [reproduce.main_reproduce, reproduce.main_plot])
+def test_command_lines_explain_themselves(main, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0 and "results" in capsys.readouterr().out
+
+
+def test_pretrain_command_line_rejects_unknown_env(capsys):
+    from worldcloner_ros.experiments.pretrain import main
+
+    with pytest.raises(SystemExit):
+        main(["LavaWarm"])
+    assert "invalid choice" in capsys.readouterr().err
