@@ -117,6 +117,7 @@ class _ActionIndex:
         self.masks = np.zeros((INITIAL_SLOTS, len(space)), dtype=np.int64)
         self.lo = np.zeros_like(self.masks)
         self.hi = np.zeros_like(self.masks)
+        self.rule_of = np.full(INITIAL_SLOTS, -1, dtype=np.int64)  # rule id per slot
 
     def add(self, box: PreconditionBox) -> None:
         if self.free:
@@ -126,9 +127,11 @@ class _ActionIndex:
             self.slots.append(None)
             if slot == len(self.masks):
                 self.masks, self.lo, self.hi = (np.concatenate([a, np.zeros_like(a)]) for a in (self.masks, self.lo, self.hi))
+                self.rule_of = np.concatenate([self.rule_of, np.full_like(self.rule_of, -1)])
         self.slots[slot] = box
         box.slot = slot
         self.used |= 1 << slot
+        self.rule_of[slot] = box.rule.id
         self._mark(box.interval, slot)
 
     def remove(self, box: PreconditionBox) -> None:
@@ -170,13 +173,20 @@ class _ActionIndex:
         hits = np.flatnonzero(np.all(masks & np.array(interval.masks, dtype=np.int64), axis=1))
         return [self.slots[i] for i in hits.tolist()]
 
-    def hull_growth(self, slots: np.ndarray, state_bits: np.ndarray) -> np.ndarray:
-        """Feature vectors each slot's AABI would newly cover if relaxed to the state."""
+    def hulls(self, slots: np.ndarray, state_bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each slot's AABI relaxed to the state: (C, F) masks and the states it newly covers."""
         lo, hi, masks = self.lo[slots], self.hi[slots], self.masks[slots]
         ordinal = np.array(self.space.ordinal)
-        old = np.where(ordinal, hi - lo + 1, np.bitwise_count(masks))
-        new = np.where(ordinal, np.maximum(hi, state_bits) - np.minimum(lo, state_bits) + 1, np.bitwise_count(masks | (1 << state_bits)))
-        return np.prod(new.astype(np.float64), axis=1) - np.prod(old.astype(np.float64), axis=1)
+        new_lo, new_hi = np.minimum(lo, state_bits), np.maximum(hi, state_bits)
+        hull = np.where(ordinal, ((np.int64(1) << (new_hi + 1)) - 1) ^ ((np.int64(1) << new_lo) - 1), masks | (np.int64(1) << state_bits))
+        growth = np.prod(np.bitwise_count(hull).astype(np.float64), axis=1) - np.prod(np.bitwise_count(masks).astype(np.float64), axis=1)
+        return hull, growth
+
+    def collides_with_other_rules(self, hulls: np.ndarray, rule_ids: np.ndarray) -> np.ndarray:
+        """(K,) bool: does hull k overlap an AABI of a rule other than ``rule_ids[k]``?"""
+        count = len(self.slots)
+        hit = np.all(self.masks[None, :count] & hulls[:, None], axis=2)
+        return np.any(hit & (self.rule_of[None, :count] != rule_ids[:, None]), axis=1)
 
     def boxes(self) -> list[PreconditionBox]:
         return [box for box in self.slots if box is not None]
@@ -429,12 +439,12 @@ class RuleModel:
         boxes = [box for rule in self._by_key.values() if rule.action == action and effect in rule.counts for box in rule.boxes]
         if not boxes:
             return None
-        point = Interval.point(self.space, s)
-        state_bits = np.array(s, dtype=np.int64) - self._lows
-        growth = index.hull_growth(np.array([box.slot for box in boxes]), state_bits)
-        for candidate in np.argsort(growth, kind="stable")[:RELAX_CANDIDATES].tolist():
+        hulls, growth = index.hulls(np.array([box.slot for box in boxes]), np.array(s, dtype=np.int64) - self._lows)
+        nearest = np.argsort(growth, kind="stable")[:RELAX_CANDIDATES]
+        clash = index.collides_with_other_rules(hulls[nearest], np.array([boxes[c].rule.id for c in nearest.tolist()]))
+        for candidate in nearest[~clash].tolist():
             box = boxes[candidate]
-            relaxed = self._collision_free_hull(index, box, box.interval.hull(point))
+            relaxed = self._collision_free_hull(index, box, Interval(self.space, hulls[candidate].tolist()))
             if relaxed is None:
                 continue
             interval, absorbed = relaxed
