@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
@@ -31,7 +31,9 @@ BURST = 25
 EXAMPLES = 60
 ENV_PREFIX = f"{names.NAMESPACE}/{names.ENV_NODE}"
 RULES_PREFIX = f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}"
+#: No shrinking: a failure against live processes is reported at once, not re-run for minutes.
 HYPOTHESIS = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+                      phases=(Phase.explicit, Phase.reuse, Phase.generate),
                       suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 _json = st.recursive(

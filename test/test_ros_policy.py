@@ -1,0 +1,157 @@
+"""All three nodes as real processes: policy_node deploys a checkpoint and drives env_node,
+rule_model_node (frozen, detector on) sees the injected novelty, and the novelty event
+switches policy_node into imagination-mixed adaptation. Hostile payloads on the policy's
+inputs are rejected and counted; it saves checkpoints on request and on SIGINT."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from conftest import latest_counters
+from worldcloner_ros.agent import PPOConfig, WorldClonerAgent
+from worldcloner_ros.agent.lifecycle import META_FILE, POLICY_FILE, RULES_FILE
+from worldcloner_ros.envs import NovGridBatch, Outcome
+from worldcloner_ros.nodes import names, qos
+from worldcloner_ros.nodes.codec import NUM_ACTIONS, WireError, default_codec
+from worldcloner_ros.world_model import RuleModel
+
+pytestmark = pytest.mark.ros
+
+ENV_ID = "NovGrid-LavaHurts-8x8-v0"
+NUM_ENVS = 4
+SEED = 2
+#: Random-walk batches the checkpoint's rule set is learned from (enough for no false alarms).
+RULE_BATCHES = 1600
+#: A small PPO so one rollout (and update) over ROS takes a fraction of a second.
+PPO_SMALL = PPOConfig(num_envs=NUM_ENVS, n_steps=32, batch_size=64, n_epochs=2)
+#: Hostile novelty events per example (within the novelty reader's depth), plus one rule set.
+BURST = 8
+EXAMPLES = 40
+#: No shrinking: a failure against live processes is reported at once, not re-run for minutes.
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
+POLICY_PREFIX = f"{names.NAMESPACE}/{names.POLICY_NODE}"
+
+
+def _checkpoint(directory: Path) -> Path:
+    """A deployable checkpoint: an untrained policy (it walks into lava a lot) and a rule set
+    learned from random pre-novelty transitions."""
+    env = NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED)
+    env.reset()
+    model = RuleModel(env.schema)
+    rng = np.random.default_rng(SEED)
+    for _ in range(RULE_BATCHES):
+        step = env.step(rng.integers(0, NUM_ACTIONS, NUM_ENVS))
+        for i in range(NUM_ENVS):
+            model.update(step.prior_states[i], int(step.actions[i]), step.next_states[i], Outcome(bool(step.terminated[i]), bool(step.goal_reached[i])))
+    WorldClonerAgent(NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED), model, PPO_SMALL, seed=SEED).save(directory)
+    return directory
+
+
+@pytest.fixture(scope="module")
+def system(node_factory, ros_client, tmp_path_factory):
+    checkpoint = _checkpoint(tmp_path_factory.mktemp("checkpoint"))
+    out = tmp_path_factory.mktemp("checkpoint_out")
+    status = ros_client.collect(String, names.POLICY_STATUS, qos.POLICY_STATUS)
+    novelty = ros_client.collect(String, names.NOVELTY, qos.NOVELTY)
+    diagnostics = ros_client.collect(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
+    env = node_factory("env_node", env_id=ENV_ID, num_envs=NUM_ENVS, seed=SEED, render_rate_hz=5.0)
+    rules = node_factory("rule_model_node", env_id=ENV_ID, rules_file=str(checkpoint / RULES_FILE),
+                         state_file=str(tmp_path_factory.mktemp("rm") / "rules.json"))
+    policy = node_factory("policy_node", env_id=ENV_ID, checkpoint=str(checkpoint), checkpoint_out=str(out),
+                          status_period_s=0.2, diagnostics_period_s=0.1)
+    return {"env": env, "rules": rules, "policy": policy, "status": status, "novelty": novelty,
+            "diagnostics": diagnostics, "out": out, "procs": (env, rules, policy)}
+
+
+def _first_event(system) -> dict | None:
+    """The first valid novelty event received (the hostile test's own payloads are skipped)."""
+    for msg in system["novelty"]:
+        try:
+            return default_codec().decode("novelty_event", msg.data)
+        except WireError:
+            continue
+    return None
+
+
+def _latest_status(system) -> dict:
+    return json.loads(system["status"][-1].data) if system["status"] else {}
+
+
+def _wait_status(system, client, what: str, condition) -> dict:
+    return client.wait_for(lambda: condition(_latest_status(system)) and _latest_status(system), what, procs=system["procs"])
+
+
+def test_policy_node_deploys_the_checkpoint_and_drives_env_node(system, ros_client) -> None:
+    status = _wait_status(system, ros_client, "policy deployed and stepping", lambda s: s.get("mode") == "deploy" and s["real_steps"] > 0)
+    assert status["env_id"] == ENV_ID and not status["novelty_seen"]
+    _wait_status(system, ros_client, "the rule set replica", lambda s: s.get("rules_version") is not None)
+    assert _first_event(system) is None, "no novelty event before injection"
+
+
+_not_json = st.text(max_size=80).map(lambda t: "<" + t)
+_wrong_version = st.sampled_from(["novelty_event/0", "novelty_event/2", "rule_set/9"]).map(lambda v: json.dumps({"schema": v}))
+_invalid_event = st.dictionaries(st.text(max_size=8), st.integers(), max_size=3).map(lambda d: json.dumps({"schema": "novelty_event/1", **d}))
+_hostile = st.one_of(_not_json, _wrong_version, _invalid_event)
+
+
+def test_policy_node_rejects_hostile_novelty_and_rule_payloads_and_keeps_driving(system, ros_client) -> None:
+    novelty = ros_client.publisher(String, names.NOVELTY, qos.NOVELTY)
+    rules = ros_client.publisher(String, names.RULES, qos.RULES)
+    sent = 0
+
+    def rejected(count: int) -> None:
+        ros_client.wait_for(lambda: latest_counters(system["diagnostics"], POLICY_PREFIX).get("rejected_total") == str(count),
+                            f"policy rejected_total == {count}", procs=system["procs"])
+
+    @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None, phases=NO_SHRINK,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(st.lists(_hostile, min_size=BURST, max_size=BURST), _hostile)
+    def burst(events: list[str], rule_set: str) -> None:
+        nonlocal sent
+        steps = _latest_status(system)["real_steps"]
+        for text in events:  # within the novelty reader's depth, so each one is counted
+            novelty.publish(String(data=text))
+        sent += len(events)
+        rejected(sent)
+        rules.publish(String(data=rule_set))  # the rules reader keeps only the newest: one at a time
+        sent += 1
+        rejected(sent)
+        _wait_status(system, ros_client, "the policy to keep stepping", lambda s: s["real_steps"] > steps)
+
+    burst()
+    assert sent == EXAMPLES * (BURST + 1)
+    assert _latest_status(system)["mode"] == "deploy" and not _latest_status(system)["novelty_seen"]
+    assert _first_event(system) is None
+
+
+def test_injected_novelty_switches_the_policy_into_imagination_mixed_adaptation(system, ros_client) -> None:
+    reply = ros_client.call(Trigger, names.INJECT_NOVELTY, Trigger.Request(), system["procs"])
+    injected_at = default_codec().decode("novelty_injection", reply.message)["total_steps"]
+    event = ros_client.wait_for(lambda: _first_event(system), "the novelty event", procs=system["procs"])
+    assert event["detected_at_step"] > injected_at and event["event"]["differing_features"] == ["terminated"]
+    _wait_status(system, ros_client, "adapt mode", lambda s: s.get("mode") == "adapt" and s["novelty_seen"])
+    status = _wait_status(system, ros_client, "imagined transitions in the update buffer",
+                          lambda s: s["imagined_steps"] > 0 and s["policy_update_transitions"] > 0)
+    assert status["real_steps"] > 0
+
+
+def test_policy_saves_checkpoints_on_request_and_on_sigint(system, ros_client) -> None:
+    reply = ros_client.call(Trigger, names.SAVE_CHECKPOINT, Trigger.Request(), system["procs"])
+    assert reply.success, reply.message
+    saved = default_codec().decode("checkpoint_saved", reply.message)
+    assert saved["path"] == str(system["out"]) and saved["mode"] == "adapt"
+    for name in (POLICY_FILE, RULES_FILE, META_FILE):
+        assert (system["out"] / name).is_file(), name
+    assert system["policy"].stop() == 0, system["policy"].log()[-3000:]
+    meta = json.loads((system["out"] / META_FILE).read_text())
+    assert meta["phase"] == "adapt" and meta["real_steps"] >= saved["real_steps"]
+    assert system["env"].alive and system["rules"].alive

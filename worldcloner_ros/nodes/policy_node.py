@@ -1,0 +1,223 @@
+"""policy_node: the WorldCloner agent (PPO + imagination) driving env_node over ROS.
+
+The core's :class:`~worldcloner_ros.agent.lifecycle.WorldClonerAgent` runs in a worker thread
+on a :class:`~worldcloner_ros.nodes.ros_batch_env.RosBatchEnv`, exactly as it runs in-process
+on ``NovGridBatch``. Loaded from a checkpoint it deploys (policy frozen); the first event on
+``/worldcloner/novelty`` switches it into adaptation with imagination mixing at ``eta``, using
+the local rule-set replica kept from ``/worldcloner/rules``. Publishes
+``/worldcloner/policy/actions`` (through the env proxy), ``/worldcloner/policy/status``
+(policy_status, latched) and ``/diagnostics``; service ``/worldcloner/policy/save_checkpoint``.
+Saves a checkpoint on request and on shutdown.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from worldcloner_ros.agent.lifecycle import META_FILE, WorldClonerAgent
+from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS, setting
+from worldcloner_ros.experiments.settings import shipped_checkpoint as novelty_checkpoint
+from worldcloner_ros.nodes import names, qos
+from worldcloner_ros.nodes.codec import WireError, default_codec
+from worldcloner_ros.nodes.ros_batch_env import LoopStopped, RosBatchEnv
+from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
+from worldcloner_ros.world_model import RuleModel
+
+#: ``eta`` parameter value meaning "the setting's own mixing ratio".
+SETTING_ETA = -1.0
+#: Episodes averaged for the status's mean return.
+RETURN_WINDOW = 50
+#: Executor threads: one serves the wire while another may wait in a service callback.
+EXECUTOR_THREADS = 3
+#: Seconds a save_checkpoint call waits for the agent thread to reach its next step.
+SAVE_WAIT_S = 30.0
+
+PARAMS = (
+    Param("env_id", "NovGrid-LavaHurts-8x8-v0", "gymnasium id of the env env_node runs (transitions of others are rejected)"),
+    Param("checkpoint", "", "checkpoint directory to deploy (empty: the shipped one for env_id, else a fresh policy that pretrains)"),
+    Param("setting", "paper", f"adaptation setting, one of {sorted(SETTINGS)} (paper: eta 0.6, n 2, no-rule = no change)"),
+    Param("checkpoint_out", "", "directory save_checkpoint and shutdown write to (empty: do not save)"),
+    Param("eta", SETTING_ETA, "mixing ratio: fraction of real transitions in the adaptation update buffer (-1: the setting's; paper 0.6)"),
+    Param("seed", 0, "seed of the policy's sampling and of the imagined env copies"),
+    Param("real_steps", 0, "stop driving after this many real env steps, all copies (0: until shutdown)"),
+    Param("step_timeout_s", 2.0, "seconds to wait for a transition batch before asking again with the same seq"),
+    Param("max_resends", 5, "unanswered re-asks before resynchronising through the env reset service"),
+    Param("ready_timeout_s", 60.0, "seconds to wait for env_node's reset service and topics at start"),
+    Param("status_period_s", 1.0, "seconds between policy_status messages"),
+    DIAGNOSTICS_PERIOD,
+)
+
+
+def shipped_checkpoint(env_id: str) -> Path | None:
+    """The pretrained checkpoint shipped for ``env_id`` (``checkpoints/<novelty>/``), if any."""
+    for novelty, novelty_env in NOVELTIES.items():
+        path = novelty_checkpoint(novelty)
+        if novelty_env == env_id and (path / META_FILE).is_file():
+            return path
+    return None
+
+
+class PolicyNode(Node):
+    """Thin ROS front of the core agent; the agent owns every learning decision."""
+
+    def __init__(self) -> None:
+        super().__init__(names.POLICY_NODE, namespace=names.NAMESPACE)
+        p = declare_params(self, PARAMS)
+        self.params = p
+        self.codec = default_codec()
+        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "policy")
+        wire = MutuallyExclusiveCallbackGroup()
+        self.env = RosBatchEnv(
+            self, p["env_id"], self.codec, step_timeout_s=p["step_timeout_s"], max_resends=p["max_resends"],
+            ready_timeout_s=p["ready_timeout_s"], callback_group=wire, on_reject=self.diagnostics.reject,
+        )
+        self.diagnostics.counts = self.env.counts
+        self.checkpoint = Path(p["checkpoint"]) if p["checkpoint"] else shipped_checkpoint(p["env_id"])
+        self.agent: WorldClonerAgent | None = None
+        self.rules_version: int | None = None
+        self.novelty_seen = False
+        self.stopped = False
+        self._status = self.create_publisher(String, names.POLICY_STATUS, qos.POLICY_STATUS)
+        self._novelty_topic = self.resolve_topic_name(names.NOVELTY)
+        self._rules_topic = self.resolve_topic_name(names.RULES)
+        self.create_subscription(String, names.NOVELTY, self._on_novelty, qos.NOVELTY, callback_group=wire)
+        self.create_subscription(String, names.RULES, self._on_rules, qos.RULES, callback_group=wire)
+        self.create_service(Trigger, names.SAVE_CHECKPOINT, self._on_save, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(p["status_period_s"], self.publish_status)
+        self._worker = threading.Thread(target=self._drive, name="agent", daemon=True)
+        self._worker.start()
+
+    # -- agent thread -------------------------------------------------------------------------
+
+    def _drive(self) -> None:
+        """Build the agent on the ROS env, then iterate rollouts until the budget or shutdown."""
+        p = self.params
+        try:
+            self.env.reset()
+            adaptation = replace(setting(p["setting"]), in_process_world_model=False)
+            if p["eta"] != SETTING_ETA:
+                adaptation = replace(adaptation, eta=p["eta"])
+            if self.checkpoint is not None:
+                self.agent = WorldClonerAgent.load(self.checkpoint, self.env, adaptation, seed=p["seed"])
+                self.agent.deploy()
+                self.get_logger().info(f"deployed checkpoint {self.checkpoint}")
+            else:
+                self.agent = WorldClonerAgent(self.env, adaptation=adaptation, seed=p["seed"])
+                self.get_logger().info("no checkpoint: a fresh policy pretrains")
+            self.publish_status()
+            while p["real_steps"] == 0 or self.agent.real_steps < p["real_steps"]:
+                self.agent.iterate()
+                self.publish_status()
+        except LoopStopped:
+            pass
+        except Exception as error:  # the node stays up to report it; the loop cannot go on
+            self.get_logger().error(f"agent loop stopped: {type(error).__name__}: {error}")
+            raise
+        finally:
+            self.stopped = True
+            self.publish_status()
+
+    # -- executor threads ---------------------------------------------------------------------
+
+    def _on_novelty(self, msg: String) -> None:
+        try:
+            event = self.codec.decode("novelty_event", msg.data)
+        except WireError as error:
+            self.diagnostics.reject(error, self._novelty_topic)
+            return
+        self.diagnostics.count("novelty_events_received")
+        self.novelty_seen = True
+        self.env.post(lambda: self._adapt(event))
+
+    def _adapt(self, event: dict[str, Any]) -> None:
+        assert self.agent is not None
+        before = self.agent.phase
+        self.agent.notify_novelty(event)
+        if self.agent.phase is not before:
+            self.get_logger().warning(f"novelty event {event['event_index']}: {before.value} -> {self.agent.phase.value} (eta {self.agent.adaptation.eta})")
+        self.publish_status()
+
+    def _on_rules(self, msg: String) -> None:
+        try:
+            payload = self.codec.decode("rule_set", msg.data)
+            model = RuleModel.from_json(payload)
+        except WireError as error:
+            self.diagnostics.reject(error, self._rules_topic)
+            return
+        self.diagnostics.count("rule_snapshots_received")
+        self.rules_version = int(model.version)
+        model.learning = False  # a replica for imagination; the rule model node learns
+        self.env.post(lambda: self.agent is not None and self.agent.set_world_model(model))
+
+    def _on_save(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        out = self.params["checkpoint_out"]
+        if not out:
+            response.success, response.message = False, "parameter checkpoint_out is empty: nowhere to save"
+            return response
+        done = threading.Event()
+        self._in_agent_thread(lambda: (self.save(Path(out)), done.set()))
+        response.success = done.wait(timeout=SAVE_WAIT_S)
+        if response.success:
+            response.message = self.codec.encode("checkpoint_saved", {"path": out, "real_steps": self._real_steps(), "mode": self._mode()})
+        else:
+            response.message = f"agent thread did not reach a step within {SAVE_WAIT_S} s; not saved"
+        return response
+
+    def _in_agent_thread(self, work: Callable[[], Any]) -> None:
+        if self.stopped or self.agent is None:
+            work()
+        else:
+            self.env.post(work)
+
+    # -- shared -------------------------------------------------------------------------------
+
+    def save(self, directory: Path) -> None:
+        if self.agent is not None:
+            self.agent.save(directory, meta={"saved_by": "policy_node", "env_id": self.params["env_id"]})
+            self.diagnostics.count("checkpoints_saved")
+
+    def _real_steps(self) -> int:
+        return int(self.agent.real_steps) if self.agent is not None else 0
+
+    def _mode(self) -> str:
+        if self.stopped:
+            return "stopped"
+        return self.agent.phase.value if self.agent is not None else "pretrain"
+
+    def publish_status(self) -> None:
+        if not self.context.ok():  # the final status of a shutdown has nowhere to go
+            return
+        agent = self.agent
+        returns = [] if agent is None else [float(r) for r in agent.episodes.returns[-RETURN_WINDOW:]]
+        self._status.publish(String(data=self.codec.encode("policy_status", {
+            "mode": self._mode(), "env_id": self.params["env_id"], "real_steps": self._real_steps(),
+            "imagined_steps": int(agent.imagined_steps) if agent else 0,
+            "policy_update_transitions": int(agent.update_transitions) if agent else 0,
+            "episodes": len(agent.episodes.returns) if agent else 0,
+            "mean_return": float(np.mean(returns)) if returns else None,
+            "rules_version": self.rules_version, "novelty_seen": self.novelty_seen,
+        })))
+
+    def close(self) -> None:
+        """Stop the agent thread and save the checkpoint (SIGINT/SIGTERM path)."""
+        self.env.stop()
+        self._worker.join(timeout=SAVE_WAIT_S)
+        if self.params["checkpoint_out"]:
+            self.save(Path(self.params["checkpoint_out"]))
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(PolicyNode, args, threads=EXECUTOR_THREADS)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,230 @@
+"""A batch env whose copies live in env_node: the agent's ``NovGridBatch`` seen through ROS.
+
+It has NovGridBatch's interface (``num_envs``, ``schema``, ``layouts``, ``states``,
+``reset()``, ``step(actions) -> BatchStep``), so the core agent drives env_node exactly as it
+drives the in-process env. ``step`` publishes an action batch with the next sequence number
+and waits for the transition batch carrying it; a reply that does not come within
+``step_timeout_s`` is asked for again with the same seq (env_node republishes instead of
+stepping twice). After ``max_resends`` silent tries (env_node restarted or gone), it
+resynchronises through the reset service and returns a step in which every copy's episode
+is *truncated*: the agent starts fresh episodes instead of hanging.
+
+``step`` runs in the agent's thread; the node's executor (another thread) delivers messages.
+Work that must happen in the agent's thread (a novelty event, a new rule set) is ``post``-ed
+and runs at the start of the next ``step``.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from rclpy.callback_groups import CallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from worldcloner_ros.envs.features import FeatureSchema, Layout
+from worldcloner_ros.nodes import names, qos
+from worldcloner_ros.nodes.codec import ActionBatch, Codec, EnvReset, Expectation, TransitionBatch, WireError
+
+
+class LoopStopped(RuntimeError):
+    """The node is shutting down: the agent's loop should end."""
+
+
+@dataclass(frozen=True)
+class WireBatchStep:
+    """A ``BatchStep`` (docs/interfaces.md) rebuilt from a transition batch."""
+
+    prior_states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    terminated: np.ndarray
+    goal_reached: np.ndarray
+    truncated: np.ndarray
+    rewards: np.ndarray
+    obs: np.ndarray
+    terminal_obs: np.ndarray
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    episode_index: np.ndarray
+    step_index: np.ndarray
+    novelty_injected: bool
+    prior_layouts: list[Layout]
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+class RosBatchEnv:
+    """NovGridBatch's interface over env_node's topics and reset service."""
+
+    def __init__(self, node: Node, env_id: str, codec: Codec, *, step_timeout_s: float, max_resends: int,
+                 ready_timeout_s: float, callback_group: CallbackGroup, on_reject: Callable[[WireError, str], None]) -> None:
+        self.node = node
+        self.env_id = env_id
+        self.codec = codec
+        self.step_timeout_s = step_timeout_s
+        self.max_resends = max_resends
+        self.ready_timeout_s = ready_timeout_s
+        self.counts: Counter[str] = Counter()
+        self._on_reject = on_reject
+        self._expect = Expectation(env_id=env_id)
+        self._actions = node.create_publisher(String, names.ACTIONS, qos.ACTIONS)
+        self._transitions = node.create_subscription(String, names.TRANSITIONS, self._on_transitions, qos.TRANSITIONS, callback_group=callback_group)
+        self._transitions_topic = node.resolve_topic_name(names.TRANSITIONS)
+        self._reset_client = node.create_client(Trigger, names.RESET, callback_group=callback_group)
+        self._lock = threading.Condition()
+        self._awaited: tuple[str, int] | None = None
+        self._reply: TransitionBatch | None = None
+        self._posted: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._stopped = threading.Event()
+        self.session = ""
+        self.seq = 0
+        self.num_envs = 0
+        self.schema: FeatureSchema | None = None
+        self.layouts: list[Layout] = []
+        self.states = np.zeros((0, 0), np.int32)
+        self.total_steps = 0
+        self.total_episodes = 0
+        self.novelty_injected = False
+        self._obs = np.zeros((0, 7, 7, 3), np.uint8)
+        self._layout_params: dict[str, Any] = {}
+
+    # -- agent thread -------------------------------------------------------------------------
+
+    def post(self, work: Callable[[], None]) -> None:
+        """Run ``work`` in the agent's thread at the start of its next ``step``."""
+        self._posted.put(work)
+
+    def stop(self) -> None:
+        """Make a waiting or future ``step``/``reset`` raise :class:`LoopStopped`."""
+        self._stopped.set()
+        with self._lock:
+            self._lock.notify_all()
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """New episodes in every copy (env_node's ``seed`` parameter seeds them, not ``seed``)."""
+        reply = EnvReset.from_wire(self.codec, self._call_reset(), self._expect)
+        self.session, self.seq = reply.session, reply.seq - 1
+        self.num_envs = reply.num_envs
+        self.schema = FeatureSchema.from_json(reply.feature_schema)
+        self._expect = Expectation(env_id=self.env_id, num_envs=self.num_envs, num_features=len(self.schema))
+        self._layout_params = {"max_steps": reply.max_steps, "agent_view_size": reply.agent_view_size, "see_through_walls": reply.see_through_walls}
+        self.layouts = [self._layout(static) for static in reply.layouts]
+        self.states, self._obs = reply.states, reply.obs
+        self.total_steps, self.total_episodes, self.novelty_injected = reply.total_steps, reply.total_episodes, reply.novelty_injected
+        self.counts["resets"] += 1
+        self._wait_matched()
+        return self._obs.copy()
+
+    def step(self, actions: np.ndarray) -> WireBatchStep:
+        """One lockstep step of every copy in env_node."""
+        self._run_posted()
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+        request = ActionBatch(self.seq + 1, self.env_id, actions).to_wire(self.codec)
+        for attempt in range(self.max_resends + 1):
+            batch = self._exchange(request, self.seq + 1)
+            if batch is not None:
+                return self._accept(batch)
+            self.counts["step_timeouts"] += 1
+            self.node.get_logger().warning(
+                f"no transition batch {self.seq + 1} within {self.step_timeout_s} s (try {attempt + 1}/{self.max_resends + 1})")
+        return self._resynchronise()
+
+    def _exchange(self, request: str, seq: int) -> TransitionBatch | None:
+        with self._lock:
+            self._awaited, self._reply = (self.session, seq), None
+            self._actions.publish(String(data=request))
+            self.counts["action_batches_published"] += 1
+            self._lock.wait_for(lambda: self._reply is not None or self._stopped.is_set(), timeout=self.step_timeout_s)
+            if self._stopped.is_set():
+                raise LoopStopped("node shutting down")
+            reply, self._awaited, self._reply = self._reply, None, None
+            return reply
+
+    def _accept(self, batch: TransitionBatch) -> WireBatchStep:
+        prior_layouts = list(self.layouts)
+        terminal_obs = batch.obs.copy()
+        for row, i in enumerate(batch.done_rows):
+            terminal_obs[i] = batch.terminal_obs[row]
+            self.layouts[i] = self._layout(batch.new_layouts[row])
+        states = batch.next_states.copy()
+        states[batch.done_rows] = batch.new_states
+        self.seq = batch.seq
+        self.total_steps, self.total_episodes, self.novelty_injected = batch.total_steps, batch.total_episodes, batch.novelty_injected
+        self._obs = batch.obs
+        self.states = states
+        self.counts["transition_batches_accepted"] += 1
+        return WireBatchStep(
+            batch.prior_states, batch.actions.astype(np.int64), batch.next_states, batch.terminated, batch.goal_reached,
+            batch.truncated, batch.rewards, batch.obs, terminal_obs, batch.episode_returns, batch.episode_lengths.astype(np.int64),
+            batch.episode_index, batch.step_index, batch.novelty_injected, prior_layouts,
+        )
+
+    def _resynchronise(self) -> WireBatchStep:
+        """env_node is not answering our seq: reset through the service, truncate every episode."""
+        self.node.get_logger().error(f"env_node silent for {self.max_resends + 1} tries; resynchronising via {names.RESET}")
+        self.counts["resynchronisations"] += 1
+        prior_states, prior_layouts, last_obs = self.states.copy(), list(self.layouts), self._obs.copy()
+        obs = self.reset()
+        n, zeros = self.num_envs, np.zeros(self.num_envs, dtype=bool)
+        return WireBatchStep(
+            prior_states, np.zeros(n, np.int64), prior_states, zeros, zeros, np.ones(n, bool), np.zeros(n, np.float32),
+            obs, last_obs, np.zeros(n, np.float32), np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64),
+            self.novelty_injected, prior_layouts,
+        )
+
+    def _run_posted(self) -> None:
+        while True:
+            try:
+                work = self._posted.get_nowait()
+            except queue.Empty:
+                return
+            work()
+
+    def _call_reset(self) -> str:
+        if not self._reset_client.wait_for_service(timeout_sec=self.ready_timeout_s):
+            raise TimeoutError(f"env reset service {self._reset_client.srv_name} not available after {self.ready_timeout_s} s")
+        done = threading.Event()
+        future = self._reset_client.call_async(Trigger.Request())
+        future.add_done_callback(lambda _: done.set())
+        while not done.wait(timeout=self.step_timeout_s):
+            if self._stopped.is_set():
+                raise LoopStopped("node shutting down")
+        return future.result().message
+
+    def _wait_matched(self) -> None:
+        """Block until actions reach env_node and its transitions reach us (DDS discovery)."""
+        deadline_tries = max(1, int(self.ready_timeout_s / self.step_timeout_s))
+        for _ in range(deadline_tries):
+            if self._actions.get_subscription_count() > 0 and self._transitions.get_publisher_count() > 0:
+                return
+            if self._stopped.wait(timeout=min(self.step_timeout_s, 0.05)):
+                raise LoopStopped("node shutting down")
+        raise TimeoutError(f"{names.ACTIONS} / {names.TRANSITIONS} not matched with env_node")
+
+    def _layout(self, static: np.ndarray) -> Layout:
+        assert self.schema is not None
+        return Layout(self.schema, np.asarray(static, np.uint8), **self._layout_params)
+
+    # -- executor thread ----------------------------------------------------------------------
+
+    def _on_transitions(self, msg: String) -> None:
+        try:
+            batch = TransitionBatch.from_wire(self.codec, msg.data, self._expect)
+        except WireError as error:
+            self._on_reject(error, self._transitions_topic)
+            return
+        with self._lock:
+            if self._awaited == (batch.session, batch.seq):
+                self._reply = batch
+                self._lock.notify_all()
+            else:
+                self.counts["transition_batches_ignored"] += 1
