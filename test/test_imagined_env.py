@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from worldcloner_ros.agent import ImaginedEnv, NoRuleChoice
+from worldcloner_ros.agent import ImaginedEnv, ImaginedVecEnv, NoRuleChoice, StartState
 from worldcloner_ros.envs import NovGridBatch
 from worldcloner_ros.world_model import RuleModel
 
@@ -116,3 +116,34 @@ def test_reset_without_sampler_and_step_before_start_are_clear_errors():
         env.reset()
     with pytest.raises(RuntimeError, match="before reset"):
         env.step(0)
+
+
+def test_batched_imagination_equals_single_copies():
+    """ImaginedVecEnv (one predict_batch per step) imagines exactly what ImaginedEnv does."""
+    env_id = "NovGrid-LavaHurts-8x8-v0"
+    model = learned_model(env_id, steps=10, seed=7, post_novelty=True)  # partial: some steps uncovered
+    real = NovGridBatch(env_id, 4, seed=7)
+    real.reset()
+    starts = [StartState(s, layout, 0) for s, layout in zip(real.states, real.layouts)]
+    order = iter(range(10**6))
+    sampler = lambda rng: starts[next(order) % len(starts)]  # noqa: E731 - deterministic starts
+    batched = ImaginedVecEnv(model, len(starts), sampler, NoRuleChoice.TRUNCATE, seed=0)
+    singles = [ImaginedEnv(model, no_rule=NoRuleChoice.TRUNCATE, stochastic=False) for _ in starts]
+    obs = batched.reset()
+    for env, start, o in zip(singles, starts, obs):
+        assert np.array_equal(env.start_from(start.state, start.layout), o)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        actions = rng.integers(0, NUM_ACTIONS, size=len(starts))
+        batched.step_async(actions)
+        obs, rewards, dones, infos = batched.step_wait()
+        for i, env in enumerate(singles):
+            o, r, term, trunc, _ = env.step(int(actions[i]))
+            assert dones[i] == (term or trunc) and rewards[i] == pytest.approx(r)
+            if dones[i]:
+                assert np.array_equal(infos[i]["terminal_observation"], o) and infos[i]["TimeLimit.truncated"] == trunc
+                start = batched._starts[i]
+                env.start_from(start.state, start.layout, start.step_count)
+            else:
+                assert np.array_equal(obs[i], o)
+    assert batched.uncovered_steps > 0

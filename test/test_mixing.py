@@ -52,7 +52,7 @@ def test_imagined_copies_share_the_latest_world_model():
     agent.iterate()
     replacement = type(agent.rule_model)(agent.real.batch.schema)
     agent.set_world_model(replacement)
-    assert all(env.model is replacement for env in agent.mixed.imagined.envs)
+    assert agent.mixed.imagined.model is replacement
 
 
 def test_batch_vec_env_logs_episodes_and_terminal_observations():

@@ -7,12 +7,13 @@ batch env with the same duck-typed interface as ``envs.NovGridBatch``.
 from worldcloner_ros.agent.imagined_env import ImaginedEnv, NoRuleChoice, StartState
 from worldcloner_ros.agent.lifecycle import AdaptationConfig, Mode, Phase, StartStatePool, WorldClonerAgent
 from worldcloner_ros.agent.policy import MiniGridCNN, PPOConfig, make_ppo
-from worldcloner_ros.agent.vec_env import BatchVecEnv, MixedVecEnv, imagined_copies
+from worldcloner_ros.agent.vec_env import BatchVecEnv, ImaginedVecEnv, MixedVecEnv, imagined_copies
 
 __all__ = [
     "AdaptationConfig",
     "BatchVecEnv",
     "ImaginedEnv",
+    "ImaginedVecEnv",
     "MiniGridCNN",
     "MixedVecEnv",
     "Mode",

@@ -101,15 +101,37 @@ class ImaginedEnv(gym.Env):
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.state is None:
             raise RuntimeError("ImaginedEnv.step before reset()/start_from()")
-        layout = self.layout
         pred = self.model.sample(self.state, int(action), self._rng) if self.stochastic else self.model.predict(self.state, int(action))
         self.step_count += 1
-        timeout = self.step_count >= layout.max_steps
         if pred is None:
             self.uncovered_steps += 1
-            obs = render_observation(self.state, layout)
-            return obs, 0.0, False, timeout or self.no_rule is NoRuleChoice.TRUNCATE, {"covered": False}
-        self.state = derive_features(pred.next_state, layout)
-        reward = minigrid_reward(self.step_count, layout.max_steps) if pred.outcome.goal_reached else 0.0
-        terminated = bool(pred.outcome.terminated)
-        return render_observation(self.state, layout), float(reward), terminated, timeout and not terminated, {"covered": True}
+            step = imagined_step(self.state, self.layout, self.step_count, None, Outcome(), self.no_rule)
+        else:
+            step = imagined_step(self.state, self.layout, self.step_count, pred.next_state, pred.outcome, self.no_rule)
+        self.state = step.state
+        return step.obs, step.reward, step.terminated, step.truncated, {"covered": pred is not None}
+
+
+@dataclass(frozen=True)
+class ImaginedStep:
+    state: np.ndarray
+    obs: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+
+
+def imagined_step(state: np.ndarray, layout: Layout, step_count: int, predicted: np.ndarray | None,
+                  outcome: Outcome, no_rule: NoRuleChoice) -> ImaginedStep:
+    """One imagined transition from a model prediction (``predicted`` None: no rule applies).
+
+    ``step_count`` is the episode's step counter after this step; shared by
+    :class:`ImaginedEnv` and the batched ``vec_env.ImaginedVecEnv`` so both imagine alike.
+    """
+    timeout = step_count >= layout.max_steps
+    if predicted is None:
+        return ImaginedStep(state, render_observation(state, layout), 0.0, False, timeout or no_rule is NoRuleChoice.TRUNCATE)
+    state = derive_features(predicted, layout)
+    reward = minigrid_reward(step_count, layout.max_steps) if outcome.goal_reached else 0.0
+    terminated = bool(outcome.terminated)
+    return ImaginedStep(state, render_observation(state, layout), float(reward), terminated, timeout and not terminated)

@@ -28,11 +28,10 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv
 
-from worldcloner_ros.agent.imagined_env import ImaginedEnv, NoRuleChoice, StartState, WorldModelLike
+from worldcloner_ros.agent.imagined_env import NoRuleChoice, StartState, WorldModelLike
 from worldcloner_ros.agent.policy import PPOConfig, make_ppo
-from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchStepLike, BatchVecEnv, MixedVecEnv, imagined_copies
+from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchStepLike, BatchVecEnv, ImaginedVecEnv, MixedVecEnv, imagined_copies
 from worldcloner_ros.envs import Outcome
 from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel, UpdateCase
@@ -209,8 +208,7 @@ class WorldClonerAgent:
         """Swap the world model imagination uses (policy_node: a newer rule set snapshot)."""
         self.rule_model = model
         if self.mixed is not None:
-            for env in self.mixed.imagined.envs:
-                env.model = model
+            self.mixed.imagined.model = model
 
     def iterate(self) -> None:
         """One rollout of ``n_steps`` per copy, then one PPO update if learning."""
@@ -266,9 +264,7 @@ class WorldClonerAgent:
 
     def _build_mixed(self) -> None:
         n_imag = imagined_copies(self.real.num_envs, self.adaptation.eta)
-        seeds = self._rng.integers(2**31, size=n_imag)
-        envs = [ImaginedEnv(self.rule_model, self.pool.sample, self.adaptation.no_rule, seed=int(s)) for s in seeds]
-        imagined = DummyVecEnv([lambda e=e: e for e in envs])
+        imagined = ImaginedVecEnv(self.rule_model, n_imag, self.pool.sample, self.adaptation.no_rule, seed=int(self._rng.integers(2**31)))
         self.mixed = MixedVecEnv(self.real, imagined)
         self._mixed_buffer = RolloutBuffer(self.ppo_config.n_steps, self.real.observation_space, self.real.action_space,
                                            device=self.ppo.device, gamma=self.ppo.gamma, gae_lambda=self.ppo.gae_lambda,

@@ -20,7 +20,9 @@ from minigrid.core.constants import OBJECT_TO_IDX
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from worldcloner_ros.agent.imagined_env import NoRuleChoice, StartSampler, StartState, imagined_step
 from worldcloner_ros.agent.policy import action_space, observation_space
+from worldcloner_ros.envs import Outcome, derive_features, render_observation, stack_states
 from worldcloner_ros.metrics import EpisodeLog
 
 LAVA = OBJECT_TO_IDX["lava"]
@@ -123,6 +125,72 @@ class BatchVecEnv(_FixedVecEnv):
         for i in np.flatnonzero(dones):
             self.episodes.add(self.real_steps, float(step.episode_returns[i]), int(step.episode_lengths[i]), bool(self._touched_lava[i]))
             self._touched_lava[i] = False
+
+
+class BatchWorldModelLike(Protocol):
+    """What batched imagination needs (``world_model.RuleModel.predict_batch``)."""
+
+    def predict_batch(self, states: np.ndarray, actions: np.ndarray) -> Any: ...
+
+
+class ImaginedVecEnv(_FixedVecEnv):
+    """N imagined copies stepped together through the model's ``predict_batch``.
+
+    Same transitions as N :class:`~worldcloner_ros.agent.imagined_env.ImaginedEnv` with
+    ``stochastic=False`` (both use ``imagined_step``): the most likely effect of each rule,
+    which is the effect in the deterministic NovGrid worlds. One vectorised model query per
+    step instead of N makes imagination cheap enough for large imagined shares.
+    """
+
+    def __init__(self, model: BatchWorldModelLike, num_envs: int, start_sampler: StartSampler,
+                 no_rule: NoRuleChoice = NoRuleChoice.NO_CHANGE, seed: int | None = None) -> None:
+        self.model = model
+        self.start_sampler = start_sampler
+        self.no_rule = NoRuleChoice(no_rule)
+        self.uncovered_steps = 0
+        self._rng = np.random.default_rng(seed)
+        self._starts: list[StartState] = []
+        self._states: list[np.ndarray] = []
+        self._counts = np.zeros(num_envs, dtype=np.int64)
+        self._actions = np.zeros(num_envs, dtype=np.int64)
+        super().__init__(num_envs, observation_space(), action_space())
+
+    def _start(self, i: int) -> np.ndarray:
+        start = self.start_sampler(self._rng)
+        self._starts[i] = start
+        self._counts[i] = start.step_count
+        self._states[i] = derive_features(start.state, start.layout)
+        return render_observation(self._states[i], start.layout)
+
+    def reset(self) -> VecEnvObs:
+        self._starts = [None] * self.num_envs  # type: ignore[list-item]
+        self._states = [None] * self.num_envs  # type: ignore[list-item]
+        return np.stack([self._start(i) for i in range(self.num_envs)])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        pred = self.model.predict_batch(stack_states(self._states), self._actions)
+        self._counts += 1
+        self.uncovered_steps += int(np.count_nonzero(~pred.covered))
+        obs = np.empty((self.num_envs,) + self.observation_space.shape, dtype=np.uint8)
+        rewards = np.zeros(self.num_envs, dtype=np.float32)
+        dones = np.zeros(self.num_envs, dtype=bool)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for i in range(self.num_envs):
+            covered = bool(pred.covered[i])
+            outcome = Outcome(bool(pred.terminated[i]), bool(pred.goal_reached[i]))
+            step = imagined_step(self._states[i], self._starts[i].layout, int(self._counts[i]),
+                                 pred.next_states[i] if covered else None, outcome, self.no_rule)
+            rewards[i], dones[i] = step.reward, step.terminated or step.truncated
+            if dones[i]:
+                infos[i] = {"terminal_observation": step.obs, "TimeLimit.truncated": step.truncated}
+                obs[i] = self._start(i)
+            else:
+                self._states[i] = step.state
+                obs[i] = step.obs
+        return obs, rewards, dones, infos
 
 
 class MixedVecEnv(_FixedVecEnv):
