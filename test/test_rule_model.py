@@ -118,6 +118,8 @@ def test_sticky_door_is_an_effect_distribution() -> None:
     p_model = sum(p for e, p in toggle.effects() if e.changes[door] != UNCHANGED)
     assert abs(p_model - p_open) < 0.06
     assert np.array_equal(model.predict(s, TOGGLE).next_state, s)  # the most likely effect: stays locked
+    copy = RuleModel.from_json(model.to_json())  # effect distributions survive the round trip
+    assert copy.to_json() == model.to_json() and copy.covering_rule(s, TOGGLE).counts == toggle.counts
     draws = [model.sample(s, TOGGLE, rng).next_state[DOORKEY.index("door_state")] for _ in range(2000)]
     assert abs(np.mean(np.array(draws) == DOORKEY.feature("door_state").code("open")) - p_model) < 0.04
 

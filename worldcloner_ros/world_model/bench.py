@@ -1,7 +1,8 @@
 """Rule model throughput on a long real DoorKeyChange stream, printed next to the env's rate.
 
 Measures, in one process on one core: ``update`` (Algorithm 1) transitions/s over the whole
-stream from an empty model and over its second half (a learned model), single ``predict``
+stream from an empty model, over its second half (a learned model) and over a replay of its
+first half (seen transitions: the no-change path), single ``predict``
 and ``NoveltyDetector.observe`` calls/s, and ``predict_batch`` states/s. The env's own step
 rate (NovGridBatch, observation included) is the yardstick: the rule model must never be the
 bottleneck of an env step. Run through ``scripts/bench_rule_model`` (``--help``).
@@ -46,10 +47,13 @@ def run(env_id: str, steps: int, seed: int, copies: int, repeats: int) -> list[t
     cases: Counter[str] = Counter()
     first = timed(lambda: cases.update(r.case.value for r in model.update_batch(*(a[:half] for a in args))))
     second = timed(lambda: cases.update(r.case.value for r in model.update_batch(*(a[half:] for a in args))))
+    replay_cases: Counter[str] = Counter()
+    replay = timed(lambda: replay_cases.update(r.case.value for r in model.update_batch(*(a[:half] for a in args))))
     rows = [
         (f"env steps (NovGridBatch x{copies}, random policy)", steps, env_rate, "the yardstick"),
         ("update, whole stream from an empty model", steps, steps / (first + second), f"target >= {UPDATE_TARGET:,}; cases {dict(cases)}"),
         ("update, second half (learned model)", steps - half, (steps - half) / second, f"{len(model)} rules, {model.num_intervals} AABIs"),
+        ("update, first half replayed (seen transitions)", half, half / replay, f"cases {dict(replay_cases)}"),
     ]
     fresh = random_transitions(env_id, PREDICT_SAMPLE, seed + 1, num_envs=copies)
     model.learning = False
