@@ -91,8 +91,10 @@ def test_repeated_seq_republishes_without_stepping_and_other_seqs_are_rejected(c
     assert server.env.total_steps == steps_before
 
 
-def _action_text(**fields: object) -> str:
-    payload = {"schema": "action_batch/1", "seq": 1, "env_id": ENV_ID, "actions": [0] * NUM_ENVS}
+def _action_text(actions: list[int] | str | None = None, **fields: object) -> str:
+    """An action batch payload; ``actions`` as a list (encoded) or as raw wire text."""
+    wire = actions if isinstance(actions, str) else encode_array(np.array(actions or [0] * NUM_ENVS, np.int32))
+    payload = {"schema": "action_batch/1", "seq": 1, "env_id": ENV_ID, "actions": wire}
     payload.update(fields)
     return json.dumps(payload)
 
@@ -101,7 +103,9 @@ def _action_text(**fields: object) -> str:
     ("{not json", RejectKind.MALFORMED_JSON, "malformed JSON"),
     ("[1, 2]", RejectKind.SCHEMA_INVALID, "expected a JSON object"),
     (_action_text(schema="action_batch/2"), RejectKind.SCHEMA_VERSION, "expected \"schema\": 'action_batch/1', got 'action_batch/2'"),
-    (_action_text(actions=[0, 0, 0, 9, 0, 0]), RejectKind.SCHEMA_INVALID, r"actions\[3\]: 9 is greater than the maximum of 6"),
+    (_action_text(actions=[0, 0, 0, 9, 0, 0]), RejectKind.CONTENT, "action 9 out of range 0..6 for env copy 3"),
+    (_action_text(actions="[0, 1]"), RejectKind.SCHEMA_INVALID, "field actions: '\\[0, 1\\]' does not match"),
+    (_action_text(actions="float32:6:" + "A" * 32), RejectKind.CONTENT, "dtype 'float32', expected 'int32'"),
     (_action_text(actions=[0, 0, 0]), RejectKind.BATCH_SIZE, "batch of 3 env copies, expected 6"),
     (_action_text(env_id="MiniGrid-Empty-5x5-v0"), RejectKind.ENV_ID, "unknown env id 'MiniGrid-Empty-5x5-v0'"),
     (_action_text(seq=-1), RejectKind.SCHEMA_INVALID, "field seq"),
@@ -114,8 +118,10 @@ def test_bad_action_batches_name_what_was_wrong(codec: Codec, text: str, kind: R
 
 
 def test_encode_refuses_to_send_an_invalid_payload(codec: Codec) -> None:
-    with pytest.raises(WireError, match="actions"):
+    with pytest.raises(WireError, match="action 7 out of range"):
         ActionBatch(1, ENV_ID, np.array([NUM_ACTIONS])).to_wire(codec)
+    with pytest.raises(WireError, match="field env_id"):
+        ActionBatch(1, "", np.array([0])).to_wire(codec)
 
 
 def test_array_encoding_round_trips_and_checks_dtype_shape_and_length() -> None:

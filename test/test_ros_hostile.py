@@ -76,24 +76,27 @@ def _counter(system, client, prefix: str, key: str, want: int) -> None:
 # -- env_node: action batches --------------------------------------------------------------
 
 
-def _action(**fields) -> dict:
-    return {"schema": "action_batch/1", "seq": 10**12, "env_id": ENV_ID, "actions": [0] * NUM_ENVS, **fields}
+def _action(actions: list[int] | None = None, **fields) -> dict:
+    wire = encode_array(np.array([0] * NUM_ENVS if actions is None else actions, np.int32))
+    return {"schema": "action_batch/1", "seq": 10**12, "env_id": ENV_ID, "actions": wire, **fields}
 
 
+_int32 = st.integers(-(2**31), 2**31 - 1)
 _actions_ok = st.lists(st.integers(0, NUM_ACTIONS - 1), min_size=NUM_ENVS, max_size=NUM_ENVS)
 hostile_actions = st.one_of(
     _not_json,
     _not_object,
     st.text(max_size=20).filter(lambda t: t != "action_batch/1").map(lambda t: json.dumps(_action(schema=t))),
-    st.tuples(_actions_ok, st.integers(0, NUM_ENVS - 1), st.integers().filter(lambda a: not 0 <= a < NUM_ACTIONS))
-      .map(lambda v: json.dumps(_action(seq=1, actions=v[0][: v[1]] + [v[2]] + v[0][v[1] + 1:]))),
+    st.tuples(_actions_ok, st.integers(0, NUM_ENVS - 1), _int32.filter(lambda a: not 0 <= a < NUM_ACTIONS))
+      .map(lambda v: json.dumps(_action(v[0][: v[1]] + [v[2]] + v[0][v[1] + 1:], seq=1))),
     st.lists(st.integers(0, NUM_ACTIONS - 1), min_size=1, max_size=40).filter(lambda a: len(a) != NUM_ENVS)
-      .map(lambda a: json.dumps(_action(seq=1, actions=a))),
+      .map(lambda a: json.dumps(_action(a, seq=1))),
     st.text(min_size=1, max_size=30).filter(lambda t: t != ENV_ID).map(lambda t: json.dumps(_action(seq=1, env_id=t))),
     st.integers(10**9, 2**53 - 1).map(lambda s: json.dumps(_action(seq=s))),  # far future seq
     st.integers(max_value=-1).map(lambda s: json.dumps(_action(seq=s))),
     st.sampled_from(["schema", "seq", "env_id", "actions"]).map(lambda k: json.dumps({f: v for f, v in _action().items() if f != k})),
     st.tuples(st.text(min_size=1, max_size=8).filter(lambda k: k not in _action()), _json).map(lambda kv: json.dumps(_action(seq=1, **{kv[0]: kv[1]}))),
+    st.one_of(_json, st.text(max_size=40)).map(lambda junk: json.dumps(_action(seq=1) | {"actions": junk})),  # not an int32 array
 )
 
 
@@ -116,7 +119,7 @@ def test_env_node_rejects_thousands_of_hostile_action_batches_and_keeps_stepping
     assert sent == EXAMPLES * BURST
     _counter(system, ros_client, ENV_PREFIX, "rejected_total", sent)
     counts = latest_counters(system["diagnostics"], ENV_PREFIX)
-    for kind in ("malformed_json", "wrong_schema_version", "schema_invalid", "unknown_env_id", "wrong_batch_size", "out_of_sequence"):
+    for kind in ("malformed_json", "wrong_schema_version", "schema_invalid", "invalid_content", "unknown_env_id", "wrong_batch_size", "out_of_sequence"):
         assert int(counts[f"rejected_{kind}"]) > 0, kind
     assert system["env"].alive and "rejected message on /worldcloner/policy/actions" in system["env"].log()
 

@@ -236,13 +236,25 @@ class ActionBatch:
     NAME = "action_batch"
 
     def to_wire(self, codec: Codec) -> str:
-        return codec.encode(self.NAME, {"seq": int(self.seq), "env_id": self.env_id, "actions": [int(a) for a in self.actions]})
+        actions = np.asarray(self.actions, np.int32)
+        check_actions(f"{self.NAME} field actions", actions)
+        return codec.encode(self.NAME, {"seq": int(self.seq), "env_id": self.env_id, "actions": encode_array(actions)})
 
     @classmethod
     def from_wire(cls, codec: Codec, text: str, expect: Expectation) -> "ActionBatch":
         payload = codec.decode(cls.NAME, text)
-        expect.check_env(cls.NAME, payload["env_id"], len(payload["actions"]))
-        return cls(int(payload["seq"]), payload["env_id"], np.asarray(payload["actions"], dtype=np.int64))
+        shape = array_shape(payload["actions"])
+        expect.check_env(cls.NAME, payload["env_id"], shape[0] if len(shape) == 1 else -1)
+        actions = decode_array(payload["actions"], f"{cls.NAME} field actions", "int32", (None,))
+        check_actions(f"{cls.NAME} field actions", actions)
+        return cls(int(payload["seq"]), payload["env_id"], actions.astype(np.int64))
+
+
+def check_actions(where: str, actions: np.ndarray) -> None:
+    """Every action a MiniGrid action; the error names the first bad one and its copy."""
+    bad = np.flatnonzero((actions < 0) | (actions >= NUM_ACTIONS))
+    if len(bad):
+        raise WireError(RejectKind.CONTENT, f"{where}: action {int(actions[bad[0]])} out of range 0..{NUM_ACTIONS - 1} for env copy {int(bad[0])}")
 
 
 #: (field, dtype, shape-after-N) of the per-copy arrays of a transition batch; F = features.
@@ -346,8 +358,7 @@ class TransitionBatch:
         new_layouts = decode_array(payload["new_layouts"], f"{cls.NAME} field new_layouts", "uint8", (done_count, None, None, 3))
         for name, states in (("prior_states", arrays["prior_states"]), ("next_states", arrays["next_states"]), ("new_states", new_states)):
             expect.check_states(f"{cls.NAME} field {name}", states)
-        if np.any((arrays["actions"] < 0) | (arrays["actions"] >= NUM_ACTIONS)):
-            raise WireError(RejectKind.CONTENT, f"{cls.NAME} field actions: values must be in 0..{NUM_ACTIONS - 1}")
+        check_actions(f"{cls.NAME} field actions", arrays["actions"])
         if arrays["prior_states"].shape != arrays["next_states"].shape:
             raise WireError(RejectKind.CONTENT, f"{cls.NAME}: prior_states {arrays['prior_states'].shape} and next_states {arrays['next_states'].shape} differ")
         return cls(

@@ -78,7 +78,7 @@ class PolicyNode(Node):
         wire = MutuallyExclusiveCallbackGroup()
         self.env = RosBatchEnv(
             self, p["env_id"], self.codec, step_timeout_s=p["step_timeout_s"], max_resends=p["max_resends"],
-            ready_timeout_s=p["ready_timeout_s"], callback_group=wire, on_reject=self.diagnostics.reject,
+            ready_timeout_s=p["ready_timeout_s"], on_reject=self.diagnostics.reject,
         )
         self.diagnostics.counts = self.env.counts
         self.checkpoint = Path(p["checkpoint"]) if p["checkpoint"] else shipped_checkpoint(p["env_id"])
@@ -211,6 +211,7 @@ class PolicyNode(Node):
         """Stop the agent thread and save the checkpoint (SIGINT/SIGTERM path)."""
         self.env.stop()
         self._worker.join(timeout=SAVE_WAIT_S)
+        self.env.close()
         if self.params["checkpoint_out"]:
             self.save(Path(self.params["checkpoint_out"]))
 

@@ -9,21 +9,26 @@ stepping twice). After ``max_resends`` silent tries (env_node restarted or gone)
 resynchronises through the reset service and returns a step in which every copy's episode
 is *truncated*: the agent starts fresh episodes instead of hanging.
 
-``step`` runs in the agent's thread; the node's executor (another thread) delivers messages.
-Work that must happen in the agent's thread (a novelty event, a new rule set) is ``post``-ed
-and runs at the start of the next ``step``.
+The proxy has its own small node (``<parent>_env``, same namespace) and executor, spun by
+the agent's thread itself while it waits for a reply: no hand-over between threads on the
+hot path (that costs a GIL switch per step, several milliseconds under load). The parent
+node's executor, in another thread, serves everything else; work it must hand to the agent's
+thread (a novelty event, a new rule set) is ``post``-ed and runs at the start of the next
+``step``.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-from rclpy.callback_groups import CallbackGroup
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -31,6 +36,10 @@ from std_srvs.srv import Trigger
 from worldcloner_ros.envs.features import FeatureSchema, Layout
 from worldcloner_ros.nodes import names, qos
 from worldcloner_ros.nodes.codec import ActionBatch, Codec, EnvReset, Expectation, TransitionBatch, WireError
+
+
+#: Longest single spin while waiting, so a stop request is seen promptly.
+STOP_POLL_S = 0.1
 
 
 class LoopStopped(RuntimeError):
@@ -65,9 +74,11 @@ class WireBatchStep:
 class RosBatchEnv:
     """NovGridBatch's interface over env_node's topics and reset service."""
 
-    def __init__(self, node: Node, env_id: str, codec: Codec, *, step_timeout_s: float, max_resends: int,
-                 ready_timeout_s: float, callback_group: CallbackGroup, on_reject: Callable[[WireError, str], None]) -> None:
-        self.node = node
+    def __init__(self, parent: Node, env_id: str, codec: Codec, *, step_timeout_s: float, max_resends: int,
+                 ready_timeout_s: float, on_reject: Callable[[WireError, str], None]) -> None:
+        self.node = rclpy.create_node(f"{parent.get_name()}_env", namespace=parent.get_namespace(), context=parent.context)
+        self._executor = SingleThreadedExecutor(context=parent.context)
+        self._executor.add_node(self.node)
         self.env_id = env_id
         self.codec = codec
         self.step_timeout_s = step_timeout_s
@@ -76,11 +87,10 @@ class RosBatchEnv:
         self.counts: Counter[str] = Counter()
         self._on_reject = on_reject
         self._expect = Expectation(env_id=env_id)
-        self._actions = node.create_publisher(String, names.ACTIONS, qos.ACTIONS)
-        self._transitions = node.create_subscription(String, names.TRANSITIONS, self._on_transitions, qos.TRANSITIONS, callback_group=callback_group)
-        self._transitions_topic = node.resolve_topic_name(names.TRANSITIONS)
-        self._reset_client = node.create_client(Trigger, names.RESET, callback_group=callback_group)
-        self._lock = threading.Condition()
+        self._actions = self.node.create_publisher(String, names.ACTIONS, qos.ACTIONS)
+        self._transitions = self.node.create_subscription(String, names.TRANSITIONS, self._on_transitions, qos.TRANSITIONS)
+        self._transitions_topic = self.node.resolve_topic_name(names.TRANSITIONS)
+        self._reset_client = self.node.create_client(Trigger, names.RESET)
         self._awaited: tuple[str, int] | None = None
         self._reply: TransitionBatch | None = None
         self._posted: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
@@ -97,6 +107,10 @@ class RosBatchEnv:
         self._obs = np.zeros((0, 7, 7, 3), np.uint8)
         self._layout_params: dict[str, Any] = {}
 
+    def close(self) -> None:
+        self._executor.shutdown()
+        self.node.destroy_node()
+
     # -- agent thread -------------------------------------------------------------------------
 
     def post(self, work: Callable[[], None]) -> None:
@@ -104,10 +118,8 @@ class RosBatchEnv:
         self._posted.put(work)
 
     def stop(self) -> None:
-        """Make a waiting or future ``step``/``reset`` raise :class:`LoopStopped`."""
+        """Make a waiting or future ``step``/``reset`` raise :class:`LoopStopped` (any thread)."""
         self._stopped.set()
-        with self._lock:
-            self._lock.notify_all()
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """New episodes in every copy (env_node's ``seed`` parameter seeds them, not ``seed``)."""
@@ -139,15 +151,27 @@ class RosBatchEnv:
         return self._resynchronise()
 
     def _exchange(self, request: str, seq: int) -> TransitionBatch | None:
-        with self._lock:
-            self._awaited, self._reply = (self.session, seq), None
-            self._actions.publish(String(data=request))
-            self.counts["action_batches_published"] += 1
-            self._lock.wait_for(lambda: self._reply is not None or self._stopped.is_set(), timeout=self.step_timeout_s)
+        self._awaited, self._reply = (self.session, seq), None
+        self._actions.publish(String(data=request))
+        self.counts["action_batches_published"] += 1
+        self._spin_until(lambda: self._reply is not None, self.step_timeout_s)
+        reply, self._awaited, self._reply = self._reply, None, None
+        return reply
+
+    def _spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
+        """Spin this proxy's executor until ``done()``; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while not done():
+            remaining = deadline - time.monotonic()
             if self._stopped.is_set():
                 raise LoopStopped("node shutting down")
-            reply, self._awaited, self._reply = self._reply, None, None
-            return reply
+            if remaining <= 0:
+                return False
+            try:
+                self._executor.spin_once(timeout_sec=min(remaining, STOP_POLL_S))
+            except ExternalShutdownException:
+                raise LoopStopped("ROS shut down") from None
+        return True
 
     def _accept(self, batch: TransitionBatch) -> WireBatchStep:
         prior_layouts = list(self.layouts)
@@ -190,31 +214,24 @@ class RosBatchEnv:
             work()
 
     def _call_reset(self) -> str:
-        if not self._reset_client.wait_for_service(timeout_sec=self.ready_timeout_s):
+        if not self._spin_until(self._reset_client.service_is_ready, self.ready_timeout_s):
             raise TimeoutError(f"env reset service {self._reset_client.srv_name} not available after {self.ready_timeout_s} s")
-        done = threading.Event()
         future = self._reset_client.call_async(Trigger.Request())
-        future.add_done_callback(lambda _: done.set())
-        while not done.wait(timeout=self.step_timeout_s):
-            if self._stopped.is_set():
-                raise LoopStopped("node shutting down")
+        if not self._spin_until(future.done, self.ready_timeout_s):
+            raise TimeoutError(f"no reply from {self._reset_client.srv_name} within {self.ready_timeout_s} s")
         return future.result().message
 
     def _wait_matched(self) -> None:
         """Block until actions reach env_node and its transitions reach us (DDS discovery)."""
-        deadline_tries = max(1, int(self.ready_timeout_s / self.step_timeout_s))
-        for _ in range(deadline_tries):
-            if self._actions.get_subscription_count() > 0 and self._transitions.get_publisher_count() > 0:
-                return
-            if self._stopped.wait(timeout=min(self.step_timeout_s, 0.05)):
-                raise LoopStopped("node shutting down")
-        raise TimeoutError(f"{names.ACTIONS} / {names.TRANSITIONS} not matched with env_node")
+        if not self._spin_until(lambda: self._actions.get_subscription_count() > 0 and self._transitions.get_publisher_count() > 0,
+                                self.ready_timeout_s):
+            raise TimeoutError(f"{names.ACTIONS} / {names.TRANSITIONS} not matched with env_node within {self.ready_timeout_s} s")
 
     def _layout(self, static: np.ndarray) -> Layout:
         assert self.schema is not None
         return Layout(self.schema, np.asarray(static, np.uint8), **self._layout_params)
 
-    # -- executor thread ----------------------------------------------------------------------
+    # -- this proxy's executor (the agent's thread, inside _spin_until) -------------------------
 
     def _on_transitions(self, msg: String) -> None:
         try:
@@ -222,9 +239,7 @@ class RosBatchEnv:
         except WireError as error:
             self._on_reject(error, self._transitions_topic)
             return
-        with self._lock:
-            if self._awaited == (batch.session, batch.seq):
-                self._reply = batch
-                self._lock.notify_all()
-            else:
-                self.counts["transition_batches_ignored"] += 1
+        if self._awaited == (batch.session, batch.seq):
+            self._reply = batch
+        else:
+            self.counts["transition_batches_ignored"] += 1
