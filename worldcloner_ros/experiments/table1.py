@@ -24,7 +24,8 @@ from tqdm import tqdm
 from worldcloner_ros.agent import WorldClonerAgent
 from worldcloner_ros.envs import NovGridBatch
 from worldcloner_ros.experiments.settings import PAPER_TABLE1, env_id, provenance, setting, shipped_checkpoint
-from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline, adaptive_efficiency, compute_metrics, update_efficiency
+from worldcloner_ros.metrics import (EpisodeLog, UpdateTimeline, adaptive_efficiency, compute_metrics, gap_normalised_efficiency,
+                                     update_efficiency)
 
 NUM_ENVS = 16
 DEFAULT_PRE_STEPS = 20_480
@@ -32,7 +33,8 @@ DEFAULT_POST_STEPS = 200_000
 RANDOM_EPISODES = 200
 #: Table 1 rows in the paper's order; our settings map onto the paper's method names.
 ROWS: tuple[tuple[str, str], ...] = (("ppo", "PPO"), ("paper", "WorldCloner"), ("best", "WorldCloner"))
-METRIC_KEYS = ("adaptive_efficiency", "adaptive_efficiency_paper_asymptote", "gap_normalised_efficiency", "pre_novelty", "asymptotic", "asymptotic_vs_random",
+METRIC_KEYS = ("adaptive_efficiency", "adaptive_efficiency_paper_asymptote", "gap_normalised_efficiency",
+               "gap_normalised_efficiency_paper_asymptote", "update_efficiency_paper_asymptote", "pre_novelty", "asymptotic", "asymptotic_vs_random",
                "update_efficiency", "gap_normalised_update_efficiency", "detection_delay", "false_detections",
                "shortcut_fraction_final", "steps_per_second")
 
@@ -115,15 +117,20 @@ def run_metrics(record: dict[str, Any], random_return: float | None) -> dict[str
     """Metrics of one stored run (None where the run never reached the threshold).
 
     Besides the paper's AE (against the run's own asymptote, which a capped run may not have
-    reached yet) it reports AE against the paper's WorldCloner asymptote for the novelty.
+    reached yet) it reports AE and the gap-normalised AE against the paper's WorldCloner
+    asymptote for the novelty: on LavaProof an agent that never takes the shortcut has its own
+    asymptote at the old path's return, and only the paper's 0.991 tells it has not adapted.
     """
     log, novelty_step = EpisodeLog.from_json(record["episodes"]), record["novelty_step"]
     timeline = UpdateTimeline(**record["timeline"])
     row = compute_metrics(log, novelty_step, timeline, record["detection_steps"], random_return)
     reference = PAPER_TABLE1[record["spec"]["novelty"]]["WorldCloner"]["asymptotic"]
-    ae_ref = adaptive_efficiency(log.split(novelty_step)[1], novelty_step, asymptote=reference)
+    post = log.split(novelty_step)[1]
+    ae_ref = adaptive_efficiency(post, novelty_step, asymptote=reference)
+    gap_ref = gap_normalised_efficiency(row.pre_novelty, post, novelty_step, asymptote=reference)
     return {**asdict(row), "adaptive_efficiency_paper_asymptote": ae_ref,
             "update_efficiency_paper_asymptote": update_efficiency(timeline, novelty_step, ae_ref),
+            "gap_normalised_efficiency_paper_asymptote": gap_ref,
             "steps_per_second": record["post_novelty_steps_per_second"]}
 
 
@@ -133,7 +140,7 @@ def run_all(specs: Iterable[RunSpec], runs_dir: Path, checkpoint_for: Any = ship
     written = []
     for spec in specs:
         path = spec.path(runs_dir)
-        if path.is_file() and json.loads(path.read_text()).get("spec") == asdict(spec):
+        if path.is_file() and _same_run(json.loads(path.read_text()), spec):
             continue
         record = run_one(spec, Path(checkpoint_for(spec.novelty)), progress)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,6 +151,11 @@ def run_all(specs: Iterable[RunSpec], runs_dir: Path, checkpoint_for: Any = ship
         if on_run is not None:
             on_run(path)
     return written
+
+
+def _same_run(record: dict[str, Any], spec: RunSpec) -> bool:
+    """A stored run counts as done when its spec and adaptation settings are the current ones."""
+    return record.get("spec") == asdict(spec) and record.get("adaptation") == setting(spec.setting).to_json()
 
 
 def load_runs(runs_dir: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
@@ -192,10 +204,10 @@ def _paper(value: float | None, digits: int | None = None) -> str:
 
 def markdown(table: dict[str, Any]) -> str:
     """The paper's Table 1 layout, our numbers beside the paper's (ours | paper)."""
-    lines = ["| novelty | method | AE @0.95 (real steps) ours / paper | AE to paper asymptote | gap-normalised AE | pre-novelty ours / paper "
+    lines = ["| novelty | method | AE @0.95 (real steps) ours / paper | AE to paper asymptote | gap-normalised AE | gap-norm. AE to paper asymptote | pre-novelty ours / paper "
              "| asymptotic ours / paper | asym. vs random | update efficiency ours / paper | detection delay | false det. "
              "| shortcut use (final) | seeds | post-novelty steps | steps/s |",
-             "|" + "---|" * 15]
+             "|" + "---|" * 16]
     for novelty, rows in table["rows"].items():
         for name, paper_name in ROWS:
             row = rows.get(name)
@@ -206,7 +218,7 @@ def markdown(table: dict[str, Any]) -> str:
                 f"| {novelty}", f"{name} ({paper_name})",
                 f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
                 _fmt(row["adaptive_efficiency_paper_asymptote"]),
-                _fmt(row["gap_normalised_efficiency"]),
+                _fmt(row["gap_normalised_efficiency"]), _fmt(row["gap_normalised_efficiency_paper_asymptote"]),
                 f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
                 f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
                 _fmt(row["asymptotic_vs_random"], 3),
