@@ -34,11 +34,12 @@ def random_returns(runs_dir: Path, novelties: list[str]) -> dict[str, float]:
 def write_summary(results: Path) -> dict:
     """Rebuild table1.json, table1.md and the figures from every stored run."""
     runs_dir = results / "runs"
-    table = summarise(runs_dir, random_returns(runs_dir, sorted(NOVELTIES)))
+    runs = load_runs(runs_dir)
+    table = summarise(runs_dir, random_returns(runs_dir, sorted({novelty for novelty, _ in runs})))
     (results / "table1.json").write_text(json.dumps(table, indent=2) + "\n")
     (results / "table1.md").write_text(markdown(table))
     by_novelty: dict[str, dict[str, list]] = {}
-    for (novelty, name), records in load_runs(runs_dir).items():
+    for (novelty, name), records in runs.items():
         by_novelty.setdefault(novelty, {})[name] = records
     for novelty, runs in by_novelty.items():
         figure(novelty, runs, results / "figures" / f"fig3_{novelty}.png")
