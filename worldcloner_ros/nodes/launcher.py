@@ -53,15 +53,19 @@ class NodeProcess:
     """One node executable run as a subprocess. Output goes to a log file, never to a pipe
     that could fill up and block the node."""
 
-    def __init__(self, executable: str, params: Mapping[str, Any], domain_id: int, log_dir: Path) -> None:
+    def __init__(self, executable: str, params: Mapping[str, Any], domain_id: int, log_dir: Path,
+                 params_file: Path | None = None) -> None:
         self.executable = executable
         self.params = dict(params)
+        self.params_file = params_file
         self.domain_id = domain_id
         self.log_path = Path(log_dir) / f"{executable}.log"
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> "NodeProcess":
         args = [str(executable_path(self.executable)), "--ros-args"]
+        if self.params_file is not None:
+            args += ["--params-file", str(self.params_file)]
         for key, value in self.params.items():
             args += ["-p", f"{key}:={_param_text(value)}"]
         self.log_path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,48 @@
+"""Node parameters: every one described, the shipped config/worldcloner.yaml names exactly
+the declared ones with their defaults, and a node really loads a parameter file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+from std_srvs.srv import Trigger
+
+from worldcloner_ros.nodes import env_node, names, policy_node, rule_model_node
+from worldcloner_ros.nodes.codec import EnvReset, Expectation, default_codec
+
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "worldcloner.yaml"
+NODES = {f"{names.NAMESPACE}/{names.ENV_NODE}": env_node.PARAMS,
+         f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}": rule_model_node.PARAMS,
+         f"{names.NAMESPACE}/{names.POLICY_NODE}": policy_node.PARAMS}
+
+
+def test_every_parameter_has_a_description_and_a_unique_name() -> None:
+    for node, params in NODES.items():
+        assert len({p.name for p in params}) == len(params), node
+        for param in params:
+            assert len(param.description) > 20, f"{node} {param.name}: describe why it exists"
+
+
+def test_shipped_config_names_every_declared_parameter_with_its_default() -> None:
+    config = yaml.safe_load(CONFIG.read_text())
+    assert set(config) == set(NODES)
+    for node, params in NODES.items():
+        values = config[node]["ros__parameters"]
+        assert set(values) == {p.name for p in params}, node
+        for param in params:
+            assert values[param.name] == param.default and type(values[param.name]) is type(param.default), f"{node} {param.name}"
+
+
+@pytest.mark.ros
+def test_env_node_loads_a_parameter_file(node_factory, ros_client, tmp_path) -> None:
+    config = yaml.safe_load(CONFIG.read_text())
+    config[f"{names.NAMESPACE}/{names.ENV_NODE}"]["ros__parameters"].update(num_envs=3, env_id="NovGrid-Empty-8x8-v0", render_rate_hz=0.0)
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(yaml.safe_dump(config))
+    env = node_factory("env_node", params_file=params_file)
+    reply = ros_client.call(Trigger, names.RESET, Trigger.Request(), (env,))
+    reset = EnvReset.from_wire(default_codec(), reply.message, Expectation("NovGrid-Empty-8x8-v0"))
+    assert reset.num_envs == 3
+    assert env.stop() == 0
