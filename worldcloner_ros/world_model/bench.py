@@ -47,12 +47,13 @@ def run(env_id: str, steps: int, seed: int, copies: int, repeats: int) -> list[t
     cases: Counter[str] = Counter()
     first = timed(lambda: cases.update(r.case.value for r in model.update_batch(*(a[:half] for a in args))))
     second = timed(lambda: cases.update(r.case.value for r in model.update_batch(*(a[half:] for a in args))))
+    learned = f"{len(model)} rules, {model.num_intervals} AABIs"
     replay_cases: Counter[str] = Counter()
     replay = timed(lambda: replay_cases.update(r.case.value for r in model.update_batch(*(a[:half] for a in args))))
     rows = [
         (f"env steps (NovGridBatch x{copies}, random policy)", steps, env_rate, "the yardstick"),
         ("update, whole stream from an empty model", steps, steps / (first + second), f"target >= {UPDATE_TARGET:,}; cases {dict(cases)}"),
-        ("update, second half (learned model)", steps - half, (steps - half) / second, f"{len(model)} rules, {model.num_intervals} AABIs"),
+        ("update, second half (learned model)", steps - half, (steps - half) / second, learned),
         ("update, first half replayed (seen transitions)", half, half / replay, f"cases {dict(replay_cases)}"),
     ]
     fresh = random_transitions(env_id, PREDICT_SAMPLE, seed + 1, num_envs=copies)
