@@ -3,6 +3,7 @@ the declared ones with their defaults, and a node really loads a parameter file.
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
@@ -45,4 +46,4 @@ def test_env_node_loads_a_parameter_file(node_factory, ros_client, tmp_path) -> 
     reply = ros_client.call(Trigger, names.RESET, Trigger.Request(), (env,))
     reset = EnvReset.from_wire(default_codec(), reply.message, Expectation("NovGrid-Empty-8x8-v0"))
     assert reset.num_envs == 3
-    assert env.stop() == 0
+    assert env.stop(sig=signal.SIGTERM) == 0, env.log()  # SIGTERM is a clean shutdown too

@@ -14,6 +14,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from std_msgs.msg import String
+from sensor_msgs.msg import Image
 from std_srvs.srv import Trigger
 
 from conftest import latest_counters
@@ -22,6 +23,7 @@ from worldcloner_ros.agent.lifecycle import META_FILE, POLICY_FILE, RULES_FILE
 from worldcloner_ros.envs import NovGridBatch, Outcome
 from worldcloner_ros.nodes import names, qos
 from worldcloner_ros.nodes.codec import NUM_ACTIONS, WireError, default_codec
+from worldcloner_ros.nodes.topdown import TILE_PX
 from worldcloner_ros.world_model import RuleModel
 
 pytestmark = pytest.mark.ros
@@ -67,8 +69,9 @@ def system(node_factory, ros_client, tmp_path_factory):
     rules = node_factory("rule_model_node", env_id=ENV_ID, rules_file=str(checkpoint / RULES_FILE),
                          state_file=str(tmp_path_factory.mktemp("rm") / "rules.json"))
     policy = node_factory("policy_node", env_id=ENV_ID, checkpoint=str(checkpoint), checkpoint_out=str(out),
-                          status_period_s=0.2, diagnostics_period_s=0.1)
-    return {"env": env, "rules": rules, "policy": policy, "status": status, "novelty": novelty,
+                          status_period_s=0.2, diagnostics_period_s=0.1, step_timeout_s=0.5, max_resends=2)
+    images = ros_client.collect(Image, names.IMAGE, qos.IMAGE)
+    return {"env": env, "rules": rules, "policy": policy, "status": status, "novelty": novelty, "images": images,
             "diagnostics": diagnostics, "out": out, "procs": (env, rules, policy)}
 
 
@@ -95,6 +98,8 @@ def test_policy_node_deploys_the_checkpoint_and_drives_env_node(system, ros_clie
     assert status["env_id"] == ENV_ID and not status["novelty_seen"]
     _wait_status(system, ros_client, "the rule set replica", lambda s: s.get("rules_version") is not None)
     assert _first_event(system) is None, "no novelty event before injection"
+    image = ros_client.wait_for(lambda: system["images"] and system["images"][-1], "a viewer image", procs=system["procs"])
+    assert image.encoding == "rgb8" and image.width == image.height == 8 * TILE_PX and len(image.data) == image.step * image.height
 
 
 _not_json = st.text(max_size=80).map(lambda t: "<" + t)
@@ -131,6 +136,18 @@ def test_policy_node_rejects_hostile_novelty_and_rule_payloads_and_keeps_driving
     assert sent == EXAMPLES * (BURST + 1)
     assert _latest_status(system)["mode"] == "deploy" and not _latest_status(system)["novelty_seen"]
     assert _first_event(system) is None
+
+
+def test_policy_recovers_when_env_node_is_killed_and_restarted(system, ros_client, node_factory) -> None:
+    policy_counts = lambda: latest_counters(system["diagnostics"], POLICY_PREFIX)  # noqa: E731
+    system["env"].kill9()
+    system["env"] = node_factory("env_node", **system["env"].params)
+    system["procs"] = (system["env"], system["rules"], system["policy"])
+    ros_client.wait_for(lambda: int(policy_counts().get("resynchronisations", "0")) >= 1,
+                        "policy_node to resynchronise with the new env_node", procs=system["procs"])
+    steps = _latest_status(system)["real_steps"]
+    _wait_status(system, ros_client, "the loop to go on with the new env_node", lambda s: s["real_steps"] > steps + NUM_ENVS * 10)
+    assert int(policy_counts()["step_timeouts"]) >= 1 and _latest_status(system)["mode"] == "deploy"
 
 
 def test_injected_novelty_switches_the_policy_into_imagination_mixed_adaptation(system, ros_client) -> None:

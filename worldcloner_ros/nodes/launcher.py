@@ -81,12 +81,12 @@ class NodeProcess:
     def returncode(self) -> int | None:
         return None if self.proc is None else self.proc.poll()
 
-    def stop(self, timeout: float = STOP_TIMEOUT_S) -> int | None:
-        """SIGINT, then kill if it does not exit within ``timeout``; the exit code."""
+    def stop(self, timeout: float = STOP_TIMEOUT_S, sig: signal.Signals = signal.SIGINT) -> int | None:
+        """``sig`` (SIGINT or SIGTERM), then kill if it does not exit within ``timeout``; the exit code."""
         if self.proc is None:
             return None
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self.proc.send_signal(sig)
             try:
                 self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:

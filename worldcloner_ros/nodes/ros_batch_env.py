@@ -40,6 +40,8 @@ from worldcloner_ros.nodes.codec import ActionBatch, Codec, EnvReset, Expectatio
 
 #: Longest single spin while waiting, so a stop request is seen promptly.
 STOP_POLL_S = 0.1
+#: Seconds one reset request may take before it is sent again.
+RESET_ATTEMPT_S = 5.0
 
 
 class LoopStopped(RuntimeError):
@@ -90,7 +92,6 @@ class RosBatchEnv:
         self._actions = self.node.create_publisher(String, names.ACTIONS, qos.ACTIONS)
         self._transitions = self.node.create_subscription(String, names.TRANSITIONS, self._on_transitions, qos.TRANSITIONS)
         self._transitions_topic = self.node.resolve_topic_name(names.TRANSITIONS)
-        self._reset_client = self.node.create_client(Trigger, names.RESET)
         self._awaited: tuple[str, int] | None = None
         self._reply: TransitionBatch | None = None
         self._posted: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
@@ -214,12 +215,23 @@ class RosBatchEnv:
             work()
 
     def _call_reset(self) -> str:
-        if not self._spin_until(self._reset_client.service_is_ready, self.ready_timeout_s):
-            raise TimeoutError(f"env reset service {self._reset_client.srv_name} not available after {self.ready_timeout_s} s")
-        future = self._reset_client.call_async(Trigger.Request())
-        if not self._spin_until(future.done, self.ready_timeout_s):
-            raise TimeoutError(f"no reply from {self._reset_client.srv_name} within {self.ready_timeout_s} s")
-        return future.result().message
+        """Call env_node's reset, re-sending on a fresh client every RESET_ATTEMPT_S: a killed
+        env_node's endpoint can look ready until discovery drops it, and a request sent only to
+        it is never answered (a request the new node also got just resets it once more)."""
+        deadline = time.monotonic() + self.ready_timeout_s
+        while True:
+            client = self.node.create_client(Trigger, names.RESET)
+            try:
+                if not self._spin_until(client.service_is_ready, deadline - time.monotonic()):
+                    raise TimeoutError(f"env reset service {client.srv_name} not available after {self.ready_timeout_s} s")
+                future = client.call_async(Trigger.Request())
+                if self._spin_until(future.done, min(RESET_ATTEMPT_S, deadline - time.monotonic())):
+                    return future.result().message
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(f"no reply from {client.srv_name} within {self.ready_timeout_s} s")
+                self.counts["reset_retries"] += 1
+            finally:
+                self.node.destroy_client(client)
 
     def _wait_matched(self) -> None:
         """Block until actions reach env_node and its transitions reach us (DDS discovery)."""
