@@ -77,11 +77,11 @@ class RuleModelNode(Node):
 
     def _on_transitions(self, msg: String) -> None:
         try:
-            report = self.server.handle_transitions(msg.data)
+            events = self.server.handle_transitions(msg.data)
         except WireError as error:
             self.diagnostics.reject(error, self._transitions_topic)
             return
-        for text in report.novelty_events:
+        for text in events:
             self._novelty.publish(String(data=text))
             self.get_logger().warning(f"novelty detected: {text}")
             self._publish_rules()

@@ -16,7 +16,6 @@ import json
 import os
 import tempfile
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,14 +28,6 @@ from worldcloner_ros.world_model import NoveltyDetector, RuleModel
 RULE_SET = "rule_set"
 #: Suffix of the file beside the state file that keeps the learn/frozen switch.
 MODE_SUFFIX = ".mode.json"
-
-
-@dataclass(frozen=True)
-class StreamReport:
-    """What one transition batch did: novelty payloads to publish, and whether it was new."""
-
-    novelty_events: list[str]
-    accepted: bool
 
 
 class RuleModelServer:
@@ -83,15 +74,17 @@ class RuleModelServer:
 
     # -- the stream ---------------------------------------------------------------------------
 
-    def handle_transitions(self, text: str) -> StreamReport:
-        """Learn from or check one transition batch (raises ``WireError`` if it is invalid)."""
+    def handle_transitions(self, text: str) -> list[str]:
+        """Learn from or check one transition batch; the novelty event payloads it raised.
+
+        Raises ``WireError`` if the batch is invalid."""
         batch = TransitionBatch.from_wire(self.codec, text, self.expect)
         if batch.session != self._session:
             self._session, self._last_seq = batch.session, batch.seq - 1
             self.counts["env_sessions"] += 1
         if batch.seq <= self._last_seq:
             self.counts["transition_batches_duplicate"] += 1
-            return StreamReport([], accepted=False)
+            return []
         self.counts["transition_batches_missed"] += batch.seq - self._last_seq - 1
         self._last_seq = batch.seq
         events = []
@@ -100,7 +93,7 @@ class RuleModelServer:
             if event is not None:
                 events.append(event)
         self.counts["transition_batches_accepted"] += 1
-        return StreamReport(events, accepted=True)
+        return events
 
     def _observe(self, batch: TransitionBatch, i: int) -> str | None:
         state, action, next_state = batch.prior_states[i], int(batch.actions[i]), batch.next_states[i]
@@ -110,6 +103,7 @@ class RuleModelServer:
             result = self.model.update(state, action, next_state, outcome)
             self.counts[f"update_{result.case.value}"] += 1
             if self.freeze_after and self.transitions_seen >= self.freeze_after:
+                self.freeze_after = 0  # once: the adapt phase after a novelty keeps learning
                 self.set_learning(False)
             return None
         event = self.detector.observe(state, action, next_state, outcome)
