@@ -47,3 +47,13 @@ def test_env_node_loads_a_parameter_file(node_factory, ros_client, tmp_path) -> 
     reset = EnvReset.from_wire(default_codec(), reply.message, Expectation("NovGrid-Empty-8x8-v0"))
     assert reset.num_envs == 3
     assert env.stop(sig=signal.SIGTERM) == 0, env.log()  # SIGTERM is a clean shutdown too
+
+
+@pytest.mark.ros
+def test_env_node_namespace_and_names_are_remappable(node_factory, ros_client) -> None:
+    env = node_factory("env_node", remaps={"__ns": "/robot1", names.INJECT_NOVELTY: "inject"}, num_envs=2, render_rate_hz=0.0)
+    reply = ros_client.call(Trigger, "/robot1/env/reset", Trigger.Request(), (env,))
+    assert EnvReset.from_wire(default_codec(), reply.message, Expectation("NovGrid-LavaHurts-8x8-v0")).num_envs == 2
+    injected = ros_client.call(Trigger, "/robot1/inject", Trigger.Request(), (env,))
+    assert default_codec().decode("novelty_injection", injected.message)["novelty_injected"]
+    assert env.stop() == 0

@@ -54,10 +54,11 @@ class NodeProcess:
     that could fill up and block the node."""
 
     def __init__(self, executable: str, params: Mapping[str, Any], domain_id: int, log_dir: Path,
-                 params_file: Path | None = None) -> None:
+                 params_file: Path | None = None, remaps: Mapping[str, str] | None = None) -> None:
         self.executable = executable
         self.params = dict(params)
         self.params_file = params_file
+        self.remaps = dict(remaps or {})
         self.domain_id = domain_id
         self.log_path = Path(log_dir) / f"{executable}.log"
         self.proc: subprocess.Popen[bytes] | None = None
@@ -68,6 +69,8 @@ class NodeProcess:
             args += ["--params-file", str(self.params_file)]
         for key, value in self.params.items():
             args += ["-p", f"{key}:={_param_text(value)}"]
+        for name, target in self.remaps.items():
+            args += ["-r", f"{name}:={target}"]
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=ros_environment(self.domain_id), cwd=repo_root())
