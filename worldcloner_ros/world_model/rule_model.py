@@ -20,9 +20,9 @@ split away; ``forget_evidence()`` (called on a novelty event) makes post-novelty
 replace old effects instead of being taken for stochasticity.
 
 Speed: rules are grouped by action; each action has a bitset index (per feature and value,
-the set of AABIs allowing that value) so coverage of a state is one AND per feature; a memo
-keyed by (state, action) serves the common no-change path until ``version`` changes;
-``predict_batch`` compiles the index into numpy tables.
+the set of AABIs allowing that value) so coverage of a state is one AND per feature and the
+AABIs an interval overlaps are ORs and ANDs of the same bitsets; ``predict_batch`` compiles
+the index into numpy tables, rebuilt when ``version`` changes.
 """
 
 from __future__ import annotations
@@ -33,20 +33,18 @@ import tempfile
 from dataclasses import dataclass
 from enum import Enum
 from functools import reduce
-from operator import and_, le
+from operator import and_, le, or_
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
-from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, high_bit, low_bit, masks_array
+from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, high_bit, low_bit, masks_array, span
 from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
 
 #: Wire/persistence schema id of a serialised rule set.
 RULE_SET_SCHEMA = "rule_set/1"
-#: The memo of (state, action) -> AABI is dropped when it grows past this many entries.
-MEMO_LIMIT = 1 << 16
 #: Bits per word of the compiled predict_batch tables.
 WORD_BITS = 64
 #: Relaxation tries the AABIs that would grow least, at most this many (a search bound:
@@ -99,12 +97,13 @@ class FrozenModelError(RuntimeError):
 
 
 class _ActionIndex:
-    """Index over one action's AABIs, by slot.
+    """Index over one action's AABIs, by slot, kept up to date on every change (no rebuilds).
 
-    ``bits[f][v]`` is the Python-int bitset of slots whose AABI allows value v of feature f
-    (coverage of one state = one AND per feature); ``masks``/``lo``/``hi`` hold the same
-    AABIs as numpy rows (free slots are all-zero masks, which overlap nothing) for the
-    vectorised interval-interval tests and relaxation costs.
+    ``bits[f][v]`` is the Python-int bitset of slots whose AABI allows value v of feature f:
+    coverage of one state is one AND per feature, and the AABIs an interval overlaps (no
+    separating axis) are, per feature, the OR over the interval's values, ANDed.
+    ``rule_bits`` is the slot bitset of each rule. numpy columns per slot (ordinal bounds,
+    categorical masks and widths, volume) give the relaxation cost of all slots at once.
     """
 
     def __init__(self, space: FeatureSpace) -> None:
@@ -114,10 +113,14 @@ class _ActionIndex:
         self.used = 0
         # rows are indexed by the feature code itself (padded below the domain's low)
         self.bits: list[list[int]] = [[0] * (low + size) for low, size in zip(space.lows, space.sizes)]
-        self.masks = np.zeros((INITIAL_SLOTS, len(space)), dtype=np.int64)
-        self.lo = np.zeros_like(self.masks)
-        self.hi = np.zeros_like(self.masks)
-        self.rule_of = np.full(INITIAL_SLOTS, -1, dtype=np.int64)  # rule id per slot
+        self.rule_bits: dict[int, int] = {}
+        self.ordinal_axes = [f for f, o in enumerate(space.ordinal) if o]
+        self.categorical_axes = [f for f, o in enumerate(space.ordinal) if not o]
+        self.lo = np.zeros((len(self.ordinal_axes), INITIAL_SLOTS), dtype=np.int64)
+        self.hi = np.zeros_like(self.lo)
+        self.category_masks = np.zeros((len(self.categorical_axes), INITIAL_SLOTS), dtype=np.int64)
+        self.category_widths = np.zeros_like(self.category_masks)
+        self.volume = np.zeros(INITIAL_SLOTS, dtype=np.float64)
 
     def add(self, box: PreconditionBox) -> None:
         if self.free:
@@ -125,18 +128,26 @@ class _ActionIndex:
         else:
             slot = len(self.slots)
             self.slots.append(None)
-            if slot == len(self.masks):
-                self.masks, self.lo, self.hi = (np.concatenate([a, np.zeros_like(a)]) for a in (self.masks, self.lo, self.hi))
-                self.rule_of = np.concatenate([self.rule_of, np.full_like(self.rule_of, -1)])
+            if slot == len(self.volume):
+                self.lo, self.hi, self.category_masks, self.category_widths, self.volume = (
+                    np.concatenate([a, np.zeros_like(a)], axis=-1) for a in (self.lo, self.hi, self.category_masks, self.category_widths, self.volume)
+                )
         self.slots[slot] = box
         box.slot = slot
         self.used |= 1 << slot
-        self.rule_of[slot] = box.rule.id
+        rule_id = box.rule.id
+        self.rule_bits[rule_id] = self.rule_bits.get(rule_id, 0) | 1 << slot
         self._mark(box.interval, slot)
 
     def remove(self, box: PreconditionBox) -> None:
         self._unmark(box.interval, box.slot)
         self.used &= ~(1 << box.slot)
+        rule_id = box.rule.id
+        left = self.rule_bits[rule_id] & ~(1 << box.slot)
+        if left:
+            self.rule_bits[rule_id] = left
+        else:
+            del self.rule_bits[rule_id]
         self.slots[box.slot] = None
         self.free.append(box.slot)
         box.slot = -1
@@ -151,42 +162,66 @@ class _ActionIndex:
         for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
             for b in bits_of(mask):
                 row[low + b] |= bit
-        self.masks[slot] = interval.masks
-        self.lo[slot] = [low_bit(m) for m in interval.masks]
-        self.hi[slot] = [high_bit(m) for m in interval.masks]
+        masks = interval.masks
+        self.lo[:, slot] = [low_bit(masks[f]) for f in self.ordinal_axes]
+        self.hi[:, slot] = [high_bit(masks[f]) for f in self.ordinal_axes]
+        self.category_masks[:, slot] = [masks[f] for f in self.categorical_axes]
+        self.category_widths[:, slot] = [masks[f].bit_count() for f in self.categorical_axes]
+        self.volume[slot] = interval.volume
 
     def _unmark(self, interval: Interval, slot: int) -> None:
         bit = ~(1 << slot)
         for row, mask, low in zip(self.bits, interval.masks, self.space.lows):
             for b in bits_of(mask):
                 row[low + b] &= bit
-        self.masks[slot] = 0
 
     def covering(self, state: list[int]) -> PreconditionBox | None:
         """The AABI holding ``state`` (AABIs of one action never overlap across rules)."""
         hits = reduce(and_, map(list.__getitem__, self.bits, state), self.used)
         return self.slots[(hits & -hits).bit_length() - 1] if hits else None
 
+    def overlap_bits(self, masks: Sequence[int], exclude: int = 0) -> int:
+        """Slot bitset of the AABIs (but ``exclude``) with no separating axis from ``masks``."""
+        hits = self.used & ~exclude
+        for row, mask, low in zip(self.bits, masks, self.space.lows):
+            allowed = 0
+            while mask:
+                b = mask & -mask
+                allowed |= row[low + b.bit_length() - 1]
+                mask ^= b
+            hits &= allowed
+            if not hits:
+                break
+        return hits
+
+    def outside_bits(self, masks: Sequence[int]) -> int:
+        """Slot bitset of the AABIs not inside the interval ``masks`` (some value outside it)."""
+        out = 0
+        for row, mask, low, full in zip(self.bits, masks, self.space.lows, self.space.full):
+            rest = full & ~mask
+            while rest:
+                b = rest & -rest
+                out |= row[low + b.bit_length() - 1]
+                rest ^= b
+        return out
+
     def overlapping(self, interval: Interval) -> list[PreconditionBox]:
-        """AABIs with no separating axis from ``interval``."""
-        masks = self.masks[: len(self.slots)]
-        hits = np.flatnonzero(np.all(masks & np.array(interval.masks, dtype=np.int64), axis=1))
-        return [self.slots[i] for i in hits.tolist()]
+        """AABIs with no separating axis from ``interval``, by slot."""
+        return [self.slots[i] for i in bits_of(self.overlap_bits(interval.masks))]
 
-    def hulls(self, slots: np.ndarray, state_bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Each slot's AABI relaxed to the state: (C, F) masks and the states it newly covers."""
-        lo, hi, masks = self.lo[slots], self.hi[slots], self.masks[slots]
-        ordinal = np.array(self.space.ordinal)
-        new_lo, new_hi = np.minimum(lo, state_bits), np.maximum(hi, state_bits)
-        hull = np.where(ordinal, ((np.int64(1) << (new_hi + 1)) - 1) ^ ((np.int64(1) << new_lo) - 1), masks | (np.int64(1) << state_bits))
-        growth = np.prod(np.bitwise_count(hull).astype(np.float64), axis=1) - np.prod(np.bitwise_count(masks).astype(np.float64), axis=1)
-        return hull, growth
+    def growth(self, state_bits: np.ndarray) -> np.ndarray:
+        """(slots,) how many states each slot's AABI would newly cover, relaxed to the state.
 
-    def collides_with_other_rules(self, hulls: np.ndarray, rule_ids: np.ndarray) -> np.ndarray:
-        """(K,) bool: does hull k overlap an AABI of a rule other than ``rule_ids[k]``?"""
+        Free slots give meaningless values; callers pick the slots of their candidates.
+        """
         count = len(self.slots)
-        hit = np.all(self.masks[None, :count] & hulls[:, None], axis=2)
-        return np.any(hit & (self.rule_of[None, :count] != rule_ids[:, None]), axis=1)
+        ordinal_bits = state_bits[self.ordinal_axes, None]
+        categorical_bits = state_bits[self.categorical_axes, None]
+        width = np.empty((len(state_bits), count))
+        split = len(self.ordinal_axes)
+        width[:split] = np.maximum(self.hi[:, :count], ordinal_bits) - np.minimum(self.lo[:, :count], ordinal_bits) + 1
+        width[split:] = self.category_widths[:, :count] + (((self.category_masks[:, :count] >> categorical_bits) & 1) ^ 1)
+        return width.prod(axis=0) - self.volume[:count]
 
     def boxes(self) -> list[PreconditionBox]:
         return [box for box in self.slots if box is not None]
@@ -220,7 +255,6 @@ class RuleModel:
         self._rules: dict[int, Rule] = {}
         self._by_key: dict[tuple[int, frozenset[Effect]], Rule] = {}
         self._index = [_ActionIndex(self.space) for _ in range(num_actions)]
-        self._memo: dict[tuple[bytes, int], tuple[PreconditionBox, int]] = {}  # (state, action) -> (AABI, version)
         self._effects: dict[bytes, Effect] = {}  # interned effects by their packed row
         self._no_change_results: dict[int, UpdateResult] = {}  # immutable, shared per rule
         self._effect_arrays: dict[Effect, tuple[np.ndarray, np.ndarray]] = {}
@@ -349,7 +383,7 @@ class RuleModel:
         action = self._check_action(action)
         s = self._as_list(state, "state")
         effect = Effect.between(self.space, s, self._as_list(next_state, "next_state"), outcome)
-        return self._update_one(s, (np.asarray(state, dtype=STATE_DTYPE).tobytes(), action), action, effect)
+        return self._update_one(s, action, effect)
 
     def update_batch(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray, terminated: np.ndarray, goal_reached: np.ndarray) -> list[UpdateResult]:
         """``update`` for each row of a transition batch, in order (validation and effects vectorised)."""
@@ -371,30 +405,23 @@ class RuleModel:
         prior, after = states[:, base], next_states[:, base]
         changes = np.where(self._ordinal[base], after - prior, np.where(after != prior, after, UNCHANGED))
         effect_rows = np.ascontiguousarray(np.concatenate([changes, np.asarray(terminated)[:, None], np.asarray(goal_reached)[:, None]], axis=1), dtype=STATE_DTYPE)
-        state_bytes, effect_bytes = states.tobytes(), effect_rows.tobytes()
-        state_size, effect_size = n * states.itemsize, effect_rows.shape[1] * effect_rows.itemsize
-        effects = self._effects
-        results = []
-        for i, (s, action) in enumerate(zip(states.tolist(), actions.tolist())):
-            key = effect_bytes[i * effect_size : (i + 1) * effect_size]
-            effect = effects.get(key)
-            if effect is None:
-                row = effect_rows[i].tolist()
-                effect = effects[key] = Effect(tuple(row[:-2]), bool(row[-2]), bool(row[-1]))
-            results.append(self._update_one(s, (state_bytes[i * state_size : (i + 1) * state_size], action), action, effect))
-        return results
+        distinct, inverse = np.unique(effect_rows.view(np.dtype((np.void, effect_rows.shape[1] * effect_rows.itemsize))).ravel(), return_inverse=True)
+        interned = [self._intern_effect(key.tobytes()) for key in distinct]
+        update_one = self._update_one
+        return [update_one(s, action, interned[e]) for s, action, e in zip(states.tolist(), actions.tolist(), inverse.tolist())]
 
-    def _update_one(self, s: list[int], memo_key: tuple[bytes, int], action: int, effect: Effect) -> UpdateResult:
+    def _intern_effect(self, row: bytes) -> Effect:
+        """The one Effect object of a packed effect row (deltas or new codes, terminated, goal)."""
+        effect = self._effects.get(row)
+        if effect is None:
+            values = np.frombuffer(row, dtype=STATE_DTYPE).tolist()
+            effect = self._effects[row] = Effect(tuple(values[:-2]), bool(values[-2]), bool(values[-1]))
+        return effect
+
+    def _update_one(self, s: list[int], action: int, effect: Effect) -> UpdateResult:
         """Algorithm 1 for one validated transition: dispatch to the four cases."""
-        memo = self._memo.get(memo_key)
-        if memo is not None and memo[1] == self.version:
-            box = memo[0]
-        else:
-            box = self._index[action].covering(s)
+        box = self._index[action].covering(s)
         if box is not None and effect in box.rule.counts:
-            if len(self._memo) >= MEMO_LIMIT:
-                self._memo.clear()
-            self._memo[memo_key] = (box, self.version)
             return self._no_change(box, effect)
         if box is not None:
             return self._resolve_collision(box, s, action, effect)
@@ -433,18 +460,19 @@ class RuleModel:
         the rules are not merged: that expansion is refused and the next candidate tried
         (s lies outside the other rule's AABI, so there is nothing of it to split). Same-rule
         AABIs the expansion touches are merged into it. Candidates go nearest first (fewest
-        newly covered states), at most ``RELAX_CANDIDATES``. None if none can take s.
+        newly covered states, ties in rule-then-AABI order), at most ``RELAX_CANDIDATES``.
+        None if none can take s.
         """
         index = self._index[action]
-        boxes = [box for rule in self._by_key.values() if rule.action == action and effect in rule.counts for box in rule.boxes]
-        if not boxes:
+        slots = [box.slot for rule in self._by_key.values() if rule.action == action and effect in rule.counts for box in rule.boxes]
+        if not slots:
             return None
-        hulls, growth = index.hulls(np.array([box.slot for box in boxes]), np.array(s, dtype=np.int64) - self._lows)
-        nearest = np.argsort(growth, kind="stable")[:RELAX_CANDIDATES]
-        clash = index.collides_with_other_rules(hulls[nearest], np.array([boxes[c].rule.id for c in nearest.tolist()]))
-        for candidate in nearest[~clash].tolist():
-            box = boxes[candidate]
-            relaxed = self._collision_free_hull(index, box, Interval(self.space, hulls[candidate].tolist()))
+        candidates = np.array(slots, dtype=np.intp)
+        growth = index.growth(np.array(s, dtype=np.int64) - self._lows)[candidates]
+        point = Interval.point(self.space, s)
+        for slot in candidates[np.argsort(growth, kind="stable")[:RELAX_CANDIDATES]].tolist():
+            box = index.slots[slot]
+            relaxed = self._collision_free_hull(index, box, box.interval.hull(point))
             if relaxed is None:
                 continue
             interval, absorbed = relaxed
@@ -464,32 +492,23 @@ class RuleModel:
         return UpdateResult(case, box.rule.id)
 
     def _collision_free_hull(self, index: _ActionIndex, box: PreconditionBox, hull: Interval) -> tuple[Interval, list[PreconditionBox]] | None:
-        """``hull`` grown over the same-rule AABIs it touches, and those AABIs; None on collision."""
-        ordinal = self._ordinal
-        masks = np.array(hull.masks, dtype=np.int64)
-        lo, hi = index.lo[box.slot].copy(), index.hi[box.slot].copy()
-        lo, hi = np.minimum(lo, self._low_bits(hull)), np.maximum(hi, self._high_bits(hull))
+        """``hull`` grown over the same-rule AABIs it touches, and those AABIs (by slot).
+
+        None on a collision: the hull (or its growth) overlaps an AABI of another rule.
+        """
+        own = index.rule_bits[box.rule.id]
+        ordinal = self.space.ordinal
+        masks = list(hull.masks)
         while True:
-            rows = index.masks[: len(index.slots)]
-            touched = np.flatnonzero(np.all(rows & masks, axis=1))
-            touched = touched[touched != box.slot]
-            if any(index.slots[i].rule is not box.rule for i in touched.tolist()):
+            touched = index.overlap_bits(masks, exclude=1 << box.slot)
+            if touched & ~own:
                 return None
-            partial = touched[np.any(rows[touched] & ~masks, axis=1)]
-            if not len(partial):
-                return Interval(self.space, masks.tolist()), [index.slots[i] for i in touched.tolist()]
-            lo = np.minimum(lo, index.lo[partial].min(axis=0))
-            hi = np.maximum(hi, index.hi[partial].max(axis=0))
-            spans = ((np.int64(1) << (hi + 1)) - 1) ^ ((np.int64(1) << lo) - 1)
-            masks = np.where(ordinal, spans, masks | np.bitwise_or.reduce(rows[partial], axis=0))
-
-    @staticmethod
-    def _low_bits(interval: Interval) -> np.ndarray:
-        return np.array([low_bit(m) for m in interval.masks], dtype=np.int64)
-
-    @staticmethod
-    def _high_bits(interval: Interval) -> np.ndarray:
-        return np.array([high_bit(m) for m in interval.masks], dtype=np.int64)
+            partial = touched and touched & index.outside_bits(masks)
+            if not partial:
+                return Interval(self.space, masks), [index.slots[i] for i in bits_of(touched)]
+            for slot in bits_of(partial):
+                masks = list(map(or_, masks, index.slots[slot].interval.masks))
+            masks = [span(low_bit(m), high_bit(m)) if o else m for m, o in zip(masks, ordinal)]
 
     def _resolve_collision(self, box: PreconditionBox, s: list[int], action: int, effect: Effect) -> UpdateResult:
         """Case 4: s lies in an AABI whose rule has another effect.
@@ -545,7 +564,7 @@ class RuleModel:
                 del self._by_key[(rule.action, rule.support)]
 
     def _changed(self) -> None:
-        self.version += 1  # memo entries of older versions are ignored from now on
+        self.version += 1  # compiled predict_batch tables of older versions are rebuilt
 
     def forget_evidence(self) -> None:
         """Drop per-AABI observation counts (rule counts stay), e.g. on a novelty event.
