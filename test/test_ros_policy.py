@@ -35,6 +35,8 @@ SEED = 2
 RULE_BATCHES = 1600
 #: A small PPO so one rollout (and update) over ROS takes a fraction of a second.
 PPO_SMALL = PPOConfig(num_envs=NUM_ENVS, n_steps=32, batch_size=64, n_epochs=2)
+#: Tries of an idempotent service call.
+CALL_ATTEMPTS = 6
 #: Hostile novelty events per example (within the novelty reader's depth), plus one rule set.
 BURST = 8
 EXAMPLES = 40
@@ -151,7 +153,8 @@ def test_policy_recovers_when_env_node_is_killed_and_restarted(system, ros_clien
 
 
 def test_injected_novelty_switches_the_policy_into_imagination_mixed_adaptation(system, ros_client) -> None:
-    reply = ros_client.call(Trigger, names.INJECT_NOVELTY, Trigger.Request(), system["procs"])
+    # idempotent, so re-sent if needed: the killed env_node's endpoint may still linger
+    reply = ros_client.call(Trigger, names.INJECT_NOVELTY, Trigger.Request(), system["procs"], attempts=CALL_ATTEMPTS)
     injected_at = default_codec().decode("novelty_injection", reply.message)["total_steps"]
     event = ros_client.wait_for(lambda: _first_event(system), "the novelty event", procs=system["procs"])
     assert event["detected_at_step"] > injected_at and event["event"]["differing_features"] == ["terminated"]
@@ -162,7 +165,7 @@ def test_injected_novelty_switches_the_policy_into_imagination_mixed_adaptation(
 
 
 def test_policy_saves_checkpoints_on_request_and_on_sigint(system, ros_client) -> None:
-    reply = ros_client.call(Trigger, names.SAVE_CHECKPOINT, Trigger.Request(), system["procs"])
+    reply = ros_client.call(Trigger, names.SAVE_CHECKPOINT, Trigger.Request(), system["procs"], attempts=CALL_ATTEMPTS)
     assert reply.success, reply.message
     saved = default_codec().decode("checkpoint_saved", reply.message)
     assert saved["path"] == str(system["out"]) and saved["mode"] == "adapt"

@@ -74,13 +74,12 @@ class PolicyNode(Node):
         p = declare_params(self, PARAMS)
         self.params = p
         self.codec = default_codec()
-        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "policy")
-        wire = MutuallyExclusiveCallbackGroup()
         self.env = RosBatchEnv(
             self, p["env_id"], self.codec, step_timeout_s=p["step_timeout_s"], max_resends=p["max_resends"],
-            ready_timeout_s=p["ready_timeout_s"], on_reject=self.diagnostics.reject,
+            ready_timeout_s=p["ready_timeout_s"], on_reject=lambda error, where: self.diagnostics.reject(error, where),
         )
-        self.diagnostics.counts = self.env.counts
+        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "policy", self.env.counts)
+        wire = MutuallyExclusiveCallbackGroup()
         self.checkpoint = Path(p["checkpoint"]) if p["checkpoint"] else shipped_checkpoint(p["env_id"])
         self.agent: WorldClonerAgent | None = None
         self.rules_version: int | None = None

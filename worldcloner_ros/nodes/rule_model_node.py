@@ -59,8 +59,7 @@ class RuleModelNode(Node):
             rules_file=Path(p["rules_file"]) if p["rules_file"] else None, learning=p["learning"],
             detector_n=p["detector_n"], freeze_after=p["freeze_after_transitions"], relearn_on_novelty=p["relearn_on_novelty"],
         )
-        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model")
-        self.diagnostics.counts = self.server.counts
+        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model", self.server.counts)
         self._novelty = self.create_publisher(String, names.NOVELTY, qos.NOVELTY)
         self._rules = self.create_publisher(String, names.RULES, qos.RULES)
         self._transitions_topic = self.resolve_topic_name(names.TRANSITIONS)

@@ -48,10 +48,11 @@ class Diagnostics:
     ``rejected_total``; level is WARN once anything was rejected, so a monitor sees it.
     """
 
-    def __init__(self, node: Node, period_s: float, component: str) -> None:
+    def __init__(self, node: Node, period_s: float, component: str, counts: Counter[str] | None = None) -> None:
+        """``counts``: a counter the wrapped core object already keeps (shared, not copied)."""
         self._node = node
         self._name = f"{node.get_fully_qualified_name()}: {component}"
-        self.counts: Counter[str] = Counter()
+        self.counts: Counter[str] = Counter() if counts is None else counts
         self.values: dict[str, str] = {}
         self._publisher = node.create_publisher(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
         self._timer = node.create_timer(period_s, self.publish)
@@ -93,6 +94,11 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, threads
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # SIGINT/SIGTERM shut the context down; an executor thread that was building its wait
+        # set at that moment raises RCLError ("context is not valid"): that is the shutdown too
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             close = getattr(node, "close", None)
