@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from worldcloner_ros.envs import Feature, FeatureKind, FeatureSchema, Outcome
-from worldcloner_ros.envs.features import DIRECTIONS
+from worldcloner_ros.envs.features import DIRECTIONS, navigation_schema
 from worldcloner_ros.experiments.detection import measure
 from worldcloner_ros.world_model import NoveltyDetector, NoveltyTrigger, RuleModel
 
@@ -46,6 +46,22 @@ def test_same_rule_violated_n_consecutive_times() -> None:
     assert data["trigger"] == "rule_violation" and data["action"] == "forward"
     assert data["predicted"] == {"agent_x": 6, "agent_y": 5, "agent_dir": "right"}
     assert data["differing_features"] == ["agent_x", "terminated"]
+
+
+def test_event_json_predicts_base_features_only() -> None:
+    """Derived features (the cell in front) need the layout: the event does not invent them."""
+    schema = navigation_schema("LavaShortcutMaze")
+    lava = {"agent_x": 3, "agent_y": 3, "agent_dir": "right", "front_type": "lava", "front_color": "red", "front_state": "none"}
+    state, moved = schema.make_state(lava), schema.make_state(lava | {"agent_x": 4, "front_type": "empty", "front_color": "none"})
+    model = RuleModel(schema)
+    model.update(state, FORWARD, moved, NOTHING)
+    model.learning = False
+    detector = NoveltyDetector(model, n=1)
+    event = detector.observe(state, FORWARD, moved, Outcome(terminated=True))
+    assert event is not None and event.differing_features == ("terminated",)
+    data = event.to_json(schema)
+    assert data["predicted"] == {"agent_x": 4, "agent_y": 3, "agent_dir": "right"}
+    assert data["observed"]["front_type"] == "empty"
 
 
 def test_same_state_failing_more_than_n_consecutive_visits() -> None:

@@ -129,6 +129,8 @@ def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros
     assert inner["action"] == "forward" and inner["state"]["front_type"] == "lava"
     assert inner["differing_features"] == ["terminated"]
     assert inner["observed"]["agent_x"] == inner["predicted"]["agent_x"]
+    # the rule model predicts base features only; the cell in front depends on the layout
+    assert set(inner["predicted"]) == {"agent_x", "agent_y", "agent_dir"} and "front_type" in inner["observed"]
     # adapt phase: the rule model learns again
     assert _status(ros_client, system, learning=True)["learning"]
 

@@ -55,14 +55,19 @@ class NoveltyEvent:
     observation_index: int
 
     def to_json(self, schema: FeatureSchema) -> dict[str, Any]:
-        """Readable form (feature and value names) for logs and the novelty topic."""
+        """Readable form (feature and value names) for logs and the novelty topic.
+
+        ``predicted`` holds the base features only: the rule model predicts those, while the
+        derived ones (the cell in front) depend on the layout, which the detector does not see.
+        """
+        predicted = schema.state_to_json(self.predicted)
         return {
             "schema": NOVELTY_EVENT_SCHEMA,
             "trigger": self.trigger.value,
             "rule_id": self.rule_id,
             "action": ACTION_NAMES[self.action],
             "state": schema.state_to_json(self.state),
-            "predicted": schema.state_to_json(self.predicted),
+            "predicted": {f.name: predicted[f.name] for f in schema.features if f.base},
             "observed": schema.state_to_json(self.observed),
             "predicted_outcome": self.predicted_outcome.to_json(),
             "observed_outcome": self.observed_outcome.to_json(),
