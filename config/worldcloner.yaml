@@ -21,6 +21,7 @@
     detector_n: 2
     freeze_after_transitions: 0
     relearn_on_novelty: true
+    generalise_novelty: false # true: a violated rule is relearned for its whole categorical context (setting 'best')
     save_period_s: 0.5
     rules_period_s: 1.0
     diagnostics_period_s: 1.0

@@ -80,6 +80,7 @@ def test_freeze_detect_relearn_and_restore_after_restart(tmp_path) -> None:
     assert event["event_index"] == 0 and "schema" not in event["event"]
     assert server.model.learning, "relearn_on_novelty: the adapt phase learns again"
     assert event["rules_version"] == frozen_version, "detected against the frozen rules"
+    assert server.version > frozen_version and server.counts["update_collision_resolution"] >= 1, "the violation itself is learned"
     for _ in range(20):
         server.handle_transitions(next_text())
     assert server.save_if_changed()
@@ -88,6 +89,12 @@ def test_freeze_detect_relearn_and_restore_after_restart(tmp_path) -> None:
     assert restarted.model.to_json() == server.model.to_json() and restarted.model.learning
     assert json.loads((tmp_path / ("rules.json" + MODE_SUFFIX)).read_text()) == {"learning": True}
     assert not restarted.save_if_changed(), "nothing changed since the reload"
+
+
+@pytest.mark.parametrize("generalise", [False, True])
+def test_generalise_novelty_reaches_the_model(tmp_path, generalise: bool) -> None:
+    server = _server(tmp_path, generalise_novelty=generalise)
+    assert server.model.generalise_novelty is generalise
 
 
 def test_a_shipped_rules_file_deploys_frozen(tmp_path) -> None:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from worldcloner_ros.envs import Feature, FeatureKind, FeatureSchema, Outcome, doorkey_schema
-from worldcloner_ros.envs.features import DIRECTIONS
+from worldcloner_ros.envs.features import DIRECTIONS, navigation_schema
 from worldcloner_ros.experiments.rule_accuracy import random_transitions
 from worldcloner_ros.world_model import UNCHANGED, FrozenModelError, RuleModel, UpdateCase
 
@@ -211,3 +211,39 @@ def test_bad_inputs_are_named() -> None:
         model.predict(np.zeros(3, dtype=np.int32), 0)
     with pytest.raises(ValueError, match="predict_batch: states must be"):
         model.predict_batch(np.zeros((2, 3), dtype=np.int32), np.zeros(2, dtype=int))
+
+
+def _lava_front(x: int, y: int, front: str) -> dict[str, object]:
+    colour = "red" if front == "lava" else "none"
+    return {"agent_x": x, "agent_y": y, "agent_dir": "right", "front_type": front, "front_color": colour, "front_state": "none"}
+
+
+@pytest.mark.parametrize("generalise", [False, True])
+def test_generalise_novelty_carves_the_violating_categorical_slab(generalise: bool) -> None:
+    """LavaHurts: "forward moves" held for empty and lava cells; then lava kills, once seen."""
+    schema = navigation_schema("LavaShortcutMaze")
+    model = RuleModel(schema)
+    for x in range(1, 6):
+        for y in range(1, 6):
+            for front in ("empty", "lava"):
+                s = schema.make_state(_lava_front(x, y, front))
+                model.update(s, FORWARD, schema.make_state(_lava_front(x + 1, y, "empty")), NOTHING)
+    assert len(model) == 1 and model.num_intervals == 1
+    model.learning = False
+    model.generalise_novelty = generalise
+    model.learning = True  # the novelty epoch: every AABI so far is pre-novelty
+    violating = schema.make_state(_lava_front(3, 3, "lava"))
+    result = model.update(violating, FORWARD, schema.make_state(_lava_front(4, 3, "empty")), Outcome(terminated=True))
+    assert result.case is UpdateCase.COLLISION_RESOLUTION
+    other_lava = model.predict(schema.make_state(_lava_front(1, 5, "lava")), FORWARD)
+    empty = model.predict(schema.make_state(_lava_front(2, 2, "empty")), FORWARD)
+    assert empty.outcome == NOTHING and empty.next_state[schema.index("agent_x")] == 3
+    # carved: all lava-front states of the old AABI now kill; paper's split: only the point
+    assert other_lava.outcome.terminated is generalise
+    assert model.predict(violating, FORWARD).outcome.terminated
+    # the carved slab is post-novelty knowledge: a later collision inside it splits as usual
+    later = model.update(schema.make_state(_lava_front(1, 5, "lava")), FORWARD, schema.make_state(_lava_front(2, 5, "empty")), NOTHING)
+    assert later.case is (UpdateCase.COLLISION_RESOLUTION if generalise else UpdateCase.NO_CHANGE)
+    assert not model.predict(schema.make_state(_lava_front(1, 5, "lava")), FORWARD).outcome.terminated
+    assert model.predict(violating, FORWARD).outcome.terminated
+    assert RuleModel.from_json(model.to_json()).to_json() == model.to_json()

@@ -63,6 +63,7 @@ class AdaptationConfig:
     focus_prob: float = 0.0  # share of imagined starts drawn from states where the model changed
     pool_capacity: int = 8192  # recent real post-novelty states imagination starts from
     adapt_ent_coef: float | None = None  # entropy coefficient during adaptation (None: keep)
+    generalise_novelty: bool = False  # RuleModel.generalise_novelty in the adapt phase
     in_process_world_model: bool = True  # False: a node owns rule learning and detection
 
     def to_json(self) -> dict[str, Any]:
@@ -200,6 +201,8 @@ class WorldClonerAgent:
         batch = self.real.batch
         for state, layout in zip(batch.states, batch.layouts):
             self.pool.add(StartState(np.array(state), layout, 0))
+        if self._in_process and isinstance(self.rule_model, RuleModel):
+            self.rule_model.generalise_novelty = self.adaptation.generalise_novelty
         self._set_rule_learning(self._in_process)
         if self.adaptation.adapt_ent_coef is not None:
             self.ppo.ent_coef = self.adaptation.adapt_ent_coef

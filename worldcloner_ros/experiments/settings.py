@@ -9,7 +9,9 @@ The two adaptation settings reported side by side:
   (eta = 0.25), half of the imagined episodes start where the world model was just
   corrected (the novelty event and later rule changes), uncovered state-action pairs end
   the imagined episode (the critic fills in instead of an invented "nothing happens"), and a
-  larger entropy bonus after detection so the frozen, converged policy explores again.
+  larger entropy bonus after detection so the frozen, converged policy explores again, and
+  a violated pre-novelty rule is relearned for the violating state's whole categorical
+  context at once (``RuleModel.generalise_novelty``) rather than one state at a time.
 * ``ppo``: the baseline: no detector, no imagination, learning stays on.
 """
 
@@ -39,7 +41,8 @@ PRETRAIN_WINDOW = 500
 SETTINGS: dict[str, AdaptationConfig] = {
     "ppo": AdaptationConfig(mode=Mode.PPO),
     "paper": AdaptationConfig(eta=0.6, detector_n=2, no_rule=NoRuleChoice.NO_CHANGE),
-    "best": AdaptationConfig(eta=0.25, detector_n=2, no_rule=NoRuleChoice.TRUNCATE, focus_prob=0.5, adapt_ent_coef=0.03),
+    "best": AdaptationConfig(eta=0.25, detector_n=2, no_rule=NoRuleChoice.TRUNCATE, focus_prob=0.5, adapt_ent_coef=0.03,
+                             generalise_novelty=True),
 }
 
 #: Paper Table 1 (3 seeds): adaptive efficiency (steps), pre, asymptotic, update efficiency.

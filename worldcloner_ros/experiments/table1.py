@@ -21,7 +21,7 @@ from typing import Any, Iterable
 import numpy as np
 from tqdm import tqdm
 
-from worldcloner_ros.agent import WorldClonerAgent
+from worldcloner_ros.agent import AdaptationConfig, WorldClonerAgent
 from worldcloner_ros.envs import NovGridBatch
 from worldcloner_ros.experiments.settings import PAPER_TABLE1, env_id, provenance, setting, shipped_checkpoint
 from worldcloner_ros.metrics import (EpisodeLog, UpdateTimeline, adaptive_efficiency, compute_metrics, gap_normalised_efficiency,
@@ -155,7 +155,8 @@ def run_all(specs: Iterable[RunSpec], runs_dir: Path, checkpoint_for: Any = ship
 
 def _same_run(record: dict[str, Any], spec: RunSpec) -> bool:
     """A stored run counts as done when its spec and adaptation settings are the current ones."""
-    return record.get("spec") == asdict(spec) and record.get("adaptation") == setting(spec.setting).to_json()
+    stored = record.get("adaptation")
+    return record.get("spec") == asdict(spec) and stored is not None and AdaptationConfig.from_json(stored) == setting(spec.setting)
 
 
 def load_runs(runs_dir: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
@@ -226,5 +227,26 @@ def markdown(table: dict[str, Any]) -> str:
                 _fmt(row["detection_delay"]), _fmt(row["false_detections"], 1),
                 _fmt(row["shortcut_fraction_final"], 2), str(len(row["seeds"])),
                 f"{max(row['post_steps']):.1E}", f"{_fmt(row['steps_per_second'], 0)} |",
+            ]))
+    return "\n".join(lines) + "\n"
+
+
+def compact_markdown(table: dict[str, Any]) -> str:
+    """The README's short form: steps to adapt and asymptote, ours beside the paper's."""
+    lines = ["| novelty | method | real steps to adapt (AE @0.95) ours / paper | gap-normalised AE | asymptotic ours / paper "
+             "| pre-novelty ours / paper | detection delay | seeds |", "|" + "---|" * 8]
+    for novelty, rows in table["rows"].items():
+        for name, paper_name in ROWS:
+            row = rows.get(name)
+            if row is None:
+                continue
+            paper = table["paper"][novelty][paper_name]
+            lines.append(" | ".join([
+                f"| {novelty}", f"{name} ({paper_name})",
+                f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
+                _fmt(row["gap_normalised_efficiency"]),
+                f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
+                f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
+                _fmt(row["detection_delay"]), f"{len(row['seeds'])} |",
             ]))
     return "\n".join(lines) + "\n"

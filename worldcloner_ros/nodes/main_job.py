@@ -113,7 +113,8 @@ class MainJob:
         a = self.args
         specs = (
             ("env_node", {"env_id": self.env_id, "num_envs": a.num_envs, "seed": a.seed}),
-            ("rule_model_node", {"env_id": self.env_id, "rules_file": str(self.checkpoint / RULES_FILE), "state_file": str(state)}),
+            ("rule_model_node", {"env_id": self.env_id, "rules_file": str(self.checkpoint / RULES_FILE), "state_file": str(state),
+                                 "generalise_novelty": SETTINGS[a.setting].generalise_novelty}),
             ("policy_node", {"env_id": self.env_id, "checkpoint": str(self.checkpoint), "setting": a.setting, "seed": a.seed,
                              "checkpoint_out": str(self.out / "checkpoint")}),
         )

@@ -36,6 +36,8 @@ PARAMS = (
     Param("detector_n", 2, "novelty detector's n: consecutive violations of one rule / failures of one state"),
     Param("freeze_after_transitions", 0, "freeze (detector on) after learning from this many transitions (0: only via set_learning)"),
     Param("relearn_on_novelty", True, "resume learning on the first novelty event (the adapt phase)"),
+    Param("generalise_novelty", False, "after a novelty event, relearn a violated pre-novelty rule for the violating state's whole "
+          "categorical context at once (the 'best' setting; the paper splits off one state at a time)"),
     Param("save_period_s", 0.5, "check this often whether the rule set changed and save it"),
     Param("rules_period_s", 1.0, "publish a rules snapshot this often when the version changed"),
     DIAGNOSTICS_PERIOD,
@@ -58,6 +60,7 @@ class RuleModelNode(Node):
             schema, p["env_id"], default_codec(), state_file=state_file,
             rules_file=Path(p["rules_file"]) if p["rules_file"] else None, learning=p["learning"],
             detector_n=p["detector_n"], freeze_after=p["freeze_after_transitions"], relearn_on_novelty=p["relearn_on_novelty"],
+            generalise_novelty=p["generalise_novelty"],
         )
         self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model", self.server.counts)
         self._novelty = self.create_publisher(String, names.NOVELTY, qos.NOVELTY)

@@ -19,6 +19,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from worldcloner_ros.envs import Outcome
 from worldcloner_ros.envs.features import FeatureSchema
 from worldcloner_ros.nodes.codec import Codec, Expectation, TransitionBatch
@@ -45,6 +47,7 @@ class RuleModelServer:
         detector_n: int,
         freeze_after: int,
         relearn_on_novelty: bool,
+        generalise_novelty: bool = False,
     ) -> None:
         self.codec = codec
         self.env_id = env_id
@@ -65,6 +68,7 @@ class RuleModelServer:
         else:
             self.model = RuleModel(schema)
             self.model.learning = learning
+        self.model.generalise_novelty = generalise_novelty
         self.detector = NoveltyDetector(self.model, n=detector_n)
         self.novelty_events = 0
         self.transitions_seen = 0
@@ -100,8 +104,7 @@ class RuleModelServer:
         outcome = Outcome(terminated=bool(batch.terminated[i]), goal_reached=bool(batch.goal_reached[i]))
         self.transitions_seen += 1
         if self.model.learning:
-            result = self.model.update(state, action, next_state, outcome)
-            self.counts[f"update_{result.case.value}"] += 1
+            self._learn(state, action, next_state, outcome)
             if self.freeze_after and self.transitions_seen >= self.freeze_after:
                 self.freeze_after = 0  # once: the adapt phase after a novelty keeps learning
                 self.set_learning(False)
@@ -117,7 +120,12 @@ class RuleModelServer:
         self.novelty_events += 1
         if self.relearn_on_novelty:
             self.set_learning(True)
+            self._learn(state, action, next_state, outcome)  # the violation is post-novelty evidence too
         return text
+
+    def _learn(self, state: np.ndarray, action: int, next_state: np.ndarray, outcome: Outcome) -> None:
+        result = self.model.update(state, action, next_state, outcome)
+        self.counts[f"update_{result.case.value}"] += 1
 
     # -- control and persistence -------------------------------------------------------------
 

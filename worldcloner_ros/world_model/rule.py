@@ -117,13 +117,14 @@ class PreconditionBox:
     with an effect distribution, not a region to split.
     """
 
-    __slots__ = ("interval", "rule", "counts", "slot")
+    __slots__ = ("interval", "rule", "counts", "slot", "prior")
 
-    def __init__(self, interval: Interval, rule: "Rule", counts: dict[Effect, int] | None = None) -> None:
+    def __init__(self, interval: Interval, rule: "Rule", counts: dict[Effect, int] | None = None, prior: bool = False) -> None:
         self.interval = interval
         self.rule = rule
         self.counts: dict[Effect, int] = counts if counts is not None else {}
         self.slot = -1
+        self.prior = prior  # learned before the current novelty epoch (see RuleModel.generalise_novelty)
 
     @property
     def observations(self) -> int:

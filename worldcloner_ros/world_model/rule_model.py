@@ -250,6 +250,10 @@ class RuleModel:
         self.space = FeatureSpace.of(schema)
         self.num_actions = num_actions
         self._learning = True
+        #: After a novelty (``forget_evidence``), case 4 on a pre-novelty AABI carves the
+        #: violating state's categorical slab instead of splitting off a point (not in the
+        #: paper; the "best" setting): a changed rule is relearned from one violation.
+        self.generalise_novelty = False
         self.version = 0
         self._next_rule_id = 0
         self._rules: dict[int, Rule] = {}
@@ -519,6 +523,8 @@ class RuleModel:
         are discarded, and s is re-handled by relaxation or creation.
         """
         rule = box.rule
+        if self.generalise_novelty and box.prior:
+            return self._carve(box, s, action, effect)
         if box.interval.is_point and box.observations > 0:
             target = self._by_key.get((action, rule.support | {effect})) or self._new_rule(action, ())
             self._remove_box(box)
@@ -538,6 +544,29 @@ class RuleModel:
         self._changed()
         handled = self._relax(s, action, effect) or self._create(s, action, effect)
         return UpdateResult(UpdateCase.COLLISION_RESOLUTION, handled.rule_id)
+
+    def _carve(self, box: PreconditionBox, s: list[int], action: int, effect: Effect) -> UpdateResult:
+        """Case 4 on a pre-novelty AABI with ``generalise_novelty``: the rule itself changed.
+
+        The slab of the AABI that agrees with s on every categorical feature (agent
+        direction, what is carried, the kind, colour and state of the cell in front; ordinal
+        ranges kept whole) moves to the rule of the observed effect. The rest of the AABI
+        stays with its rule as disjoint pieces, still pre-novelty, so another context that
+        changed is carved in its turn.
+        """
+        masks, point = box.interval.masks, Interval.point(self.space, s).masks
+        slab = list(masks)
+        for f, ordinal in enumerate(self.space.ordinal):
+            if not ordinal and masks[f] != point[f]:
+                rest = list(slab)
+                rest[f] = masks[f] & ~point[f]
+                self._add_box(box.rule, PreconditionBox(Interval(self.space, rest), box.rule, prior=True))
+                slab[f] = point[f]
+        self._remove_box(box)
+        target = self._by_key.get((action, frozenset((effect,)))) or self._new_rule(action, (effect,))
+        carved = PreconditionBox(Interval(self.space, slab), target)
+        self._add_box(target, carved)
+        return self._credit(carved, effect, UpdateCase.COLLISION_RESOLUTION)
 
     # -- rule set bookkeeping --------------------------------------------------------------
 
@@ -576,6 +605,7 @@ class RuleModel:
         for rule in self._rules.values():
             for box in rule.boxes:
                 box.counts = {}
+                box.prior = True
         self._changed()
 
     # -- helpers -------------------------------------------------------------------------------
