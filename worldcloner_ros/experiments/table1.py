@@ -203,50 +203,48 @@ def _paper(value: float | None, digits: int | None = None) -> str:
     return f"{value:.{digits}f}" if digits is not None else f"{value:.2E}"
 
 
+def _rows(table: dict[str, Any]) -> Iterable[tuple[str, str, str, dict[str, Any], dict[str, Any]]]:
+    """(novelty, setting, paper method, our row, the paper's row) in the paper's order."""
+    for novelty, rows in table["rows"].items():
+        for name, paper_name in ROWS:
+            if name in rows:
+                yield novelty, name, paper_name, rows[name], table["paper"][novelty][paper_name]
+
+
 def markdown(table: dict[str, Any]) -> str:
     """The paper's Table 1 layout, our numbers beside the paper's (ours | paper)."""
     lines = ["| novelty | method | AE @0.95 (real steps) ours / paper | AE to paper asymptote | gap-normalised AE | gap-norm. AE to paper asymptote | pre-novelty ours / paper "
              "| asymptotic ours / paper | asym. vs random | update efficiency ours / paper | detection delay | false det. "
              "| shortcut use (final) | seeds | post-novelty steps | steps/s |",
              "|" + "---|" * 16]
-    for novelty, rows in table["rows"].items():
-        for name, paper_name in ROWS:
-            row = rows.get(name)
-            if row is None:
-                continue
-            paper = table["paper"][novelty][paper_name]
-            lines.append(" | ".join([
-                f"| {novelty}", f"{name} ({paper_name})",
-                f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
-                _fmt(row["adaptive_efficiency_paper_asymptote"]),
-                _fmt(row["gap_normalised_efficiency"]), _fmt(row["gap_normalised_efficiency_paper_asymptote"]),
-                f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
-                f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
-                _fmt(row["asymptotic_vs_random"], 3),
-                f"{_fmt(row['update_efficiency'])} / {_paper(paper['update_efficiency'])}",
-                _fmt(row["detection_delay"]), _fmt(row["false_detections"], 1),
-                _fmt(row["shortcut_fraction_final"], 2), str(len(row["seeds"])),
-                f"{max(row['post_steps']):.1E}", f"{_fmt(row['steps_per_second'], 0)} |",
-            ]))
+    for novelty, name, paper_name, row, paper in _rows(table):
+        lines.append(" | ".join([
+            f"| {novelty}", f"{name} ({paper_name})",
+            f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
+            _fmt(row["adaptive_efficiency_paper_asymptote"]),
+            _fmt(row["gap_normalised_efficiency"]), _fmt(row["gap_normalised_efficiency_paper_asymptote"]),
+            f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
+            f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
+            _fmt(row["asymptotic_vs_random"], 3),
+            f"{_fmt(row['update_efficiency'])} / {_paper(paper['update_efficiency'])}",
+            _fmt(row["detection_delay"]), _fmt(row["false_detections"], 1),
+            _fmt(row["shortcut_fraction_final"], 2), str(len(row["seeds"])),
+            f"{max(row['post_steps']):.1E}", f"{_fmt(row['steps_per_second'], 0)} |",
+        ]))
     return "\n".join(lines) + "\n"
 
 
 def compact_markdown(table: dict[str, Any]) -> str:
     """The README's short form: steps to adapt and asymptote, ours beside the paper's."""
-    lines = ["| novelty | method | real steps to adapt (AE @0.95) ours / paper | gap-normalised AE | asymptotic ours / paper "
+    lines = ["| novelty | method | real steps to adapt (AE @0.95) ours / paper | gap-normalised AE to the paper's asymptote | asymptotic ours / paper "
              "| pre-novelty ours / paper | detection delay | seeds |", "|" + "---|" * 8]
-    for novelty, rows in table["rows"].items():
-        for name, paper_name in ROWS:
-            row = rows.get(name)
-            if row is None:
-                continue
-            paper = table["paper"][novelty][paper_name]
-            lines.append(" | ".join([
-                f"| {novelty}", f"{name} ({paper_name})",
-                f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
-                _fmt(row["gap_normalised_efficiency"]),
-                f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
-                f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
-                _fmt(row["detection_delay"]), f"{len(row['seeds'])} |",
-            ]))
+    for novelty, name, paper_name, row, paper in _rows(table):
+        lines.append(" | ".join([
+            f"| {novelty}", f"{name} ({paper_name})",
+            f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
+            _fmt(row["gap_normalised_efficiency_paper_asymptote"]),
+            f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
+            f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
+            _fmt(row["detection_delay"]), f"{len(row['seeds'])} |",
+        ]))
     return "\n".join(lines) + "\n"
