@@ -13,8 +13,6 @@ place for it), so a restarted node resumes in the phase it was in.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ from worldcloner_ros.envs import Outcome
 from worldcloner_ros.envs.features import FeatureSchema
 from worldcloner_ros.nodes.codec import Codec, Expectation, TransitionBatch
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel
+from worldcloner_ros.world_model.serialization import write_atomic
 
 #: Wire name of a rule set snapshot (engineer B's schema).
 RULE_SET = "rule_set"
@@ -158,7 +157,7 @@ class RuleModelServer:
             return False
         self.state_file.parent.mkdir(parents=True, exist_ok=True)
         self.model.save(self.state_file)
-        _write_atomic(_mode_file(self.state_file), json.dumps({"learning": bool(self.model.learning)}))
+        write_atomic(_mode_file(self.state_file), json.dumps({"learning": bool(self.model.learning)}))
         self._saved_version = self.model.version
         self.counts["saves"] += 1
         return True
@@ -178,15 +177,3 @@ def _read_mode(state_file: Path, default: bool) -> bool:
     return bool(json.loads(path.read_text())["learning"]) if path.exists() else default
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temp file beside ``path``, then rename over it."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -29,12 +29,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from enum import Enum
 from functools import reduce
 from operator import and_, le, or_
-from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -42,6 +40,7 @@ import numpy as np
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
 from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, high_bit, low_bit, masks_array, span
 from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
+from worldcloner_ros.world_model.serialization import validate_rule_set, write_atomic
 
 #: Wire/persistence schema id of a serialised rule set.
 RULE_SET_SCHEMA = "rule_set/1"
@@ -695,7 +694,6 @@ class RuleModel:
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> "RuleModel":
         """Inverse of ``to_json`` (validates against the JSON Schema first)."""
-        from worldcloner_ros.world_model.serialization import validate_rule_set
 
         validate_rule_set(data)
         model = cls(FeatureSchema.from_json(data["feature_schema"]), int(data["num_actions"]))
@@ -723,18 +721,7 @@ class RuleModel:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the JSON rule set atomically (temp file in the same folder, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_json(), f, indent=1)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, json.dumps(self.to_json(), indent=1))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> "RuleModel":
