@@ -21,6 +21,7 @@ from worldcloner_ros.nodes.codec import (
     RejectKind,
     TransitionBatch,
     WireError,
+    _inline_check,
     decode_array,
     default_codec,
     encode_array,
@@ -199,3 +200,49 @@ def test_decoding_anything_raises_only_wire_errors(codec: Codec, traffic, data: 
         decoders[which](text)
     except WireError as error:
         assert str(error)
+
+
+def _errors(validator: object, payload: object) -> list[tuple[tuple[object, ...], str]]:
+    return sorted((tuple(e.absolute_path), e.message) for e in validator.iter_errors(payload))  # type: ignore[attr-defined]
+
+
+_edge_values = _json_values | st.sampled_from([1.0, 2.5, -1, 0, True, False, 2**63, "", "int32::", "uint8:0:==", "bool:3:AAAA"])
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_inline_property_checks_give_exactly_jsonschemas_errors(codec: Codec, traffic, data: st.DataObject) -> None:
+    """The codec's validator checks flat fields inline for speed; on any payload it must report
+    what plain Draft 2020-12 jsonschema reports, error for error."""
+    _, texts, _ = traffic
+    valid = {"transition_batch": json.loads(texts[1]), "env_reset": json.loads(texts[0]), "action_batch": json.loads(_action_text())}
+    name = data.draw(st.sampled_from(sorted(valid)))
+    payload = dict(valid[name])
+    for key in data.draw(st.lists(st.sampled_from(sorted(payload) + ["extra"]), max_size=3)):
+        if data.draw(st.booleans()):
+            payload[key] = data.draw(_edge_values)
+        else:
+            payload.pop(key, None)
+    fast, plain = codec._validator(name), Draft202012Validator(codec.schema(name))
+    assert _errors(fast, payload) == _errors(plain, payload)
+
+
+def test_inline_checks_pass_every_valid_payload_without_jsonschemas_descent(codec: Codec, traffic, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The speed-up is real: a valid lockstep payload's flat fields never reach ``descend``."""
+    _, texts, _ = traffic
+    validator = codec._validator("transition_batch")
+    monkeypatch.setattr(type(validator), "descend", lambda *a, **k: pytest.fail("descended into a flat field"))
+    codec.validate("transition_batch", json.loads(texts[1]))
+
+
+def test_inline_checks_compile_for_every_subschema_of_every_payload(codec: Codec) -> None:
+    """Unusual subschemas (type lists, nested objects, enums) fall back to jsonschema, never raise."""
+    def walk(node: object) -> int:
+        if isinstance(node, list):
+            return sum(walk(item) for item in node)
+        if not isinstance(node, dict):
+            return 0
+        _inline_check(node)
+        return 1 + sum(walk(value) for value in node.values())
+
+    assert sum(walk(codec.schema(name)) for name in codec.names) > 100

@@ -13,16 +13,18 @@ whose message names the schema, the field and what was expected.
 
 from __future__ import annotations
 
-import base64
+import binascii
 import json
+import math
+import re
 from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
-from jsonschema import Draft202012Validator
+from jsonschema import Draft202012Validator, ValidationError, validators
 from minigrid.core.actions import Actions
 
 #: Version of every payload schema this codec speaks.
@@ -77,7 +79,7 @@ class Codec:
         definitions = documents.get(COMMON_SCHEMA, {}).get("$defs", {})
         # Shared definitions are inlined once here: resolving $ref per message doubles the cost.
         self._validators = {
-            name: Draft202012Validator(_inline_common_refs(doc, definitions))
+            name: WireValidator(_inline_common_refs(doc, definitions))
             for name, doc in documents.items() if name != COMMON_SCHEMA
         }
 
@@ -88,7 +90,7 @@ class Codec:
     def schema(self, name: str) -> dict[str, Any]:
         return self._validator(name).schema
 
-    def _validator(self, name: str) -> Draft202012Validator:
+    def _validator(self, name: str) -> Any:
         try:
             return self._validators[name]
         except KeyError:
@@ -121,6 +123,92 @@ class Codec:
             raise WireError(RejectKind.MALFORMED_JSON, f"{name}/{WIRE_VERSION}: malformed JSON ({exc})") from None
         self.validate(name, payload)
         return payload
+
+
+# -- validation ------------------------------------------------------------------------------
+
+#: Keywords that only annotate a subschema (no effect on validity).
+_ANNOTATIONS = frozenset({"description", "title", "$comment", "examples", "default"})
+#: Exact (or stricter) stand-ins for Draft 2020-12's type checks, for the inline property checks.
+_INLINE_TYPES: dict[str, Callable[[Any], bool]] = {
+    "string": lambda x: isinstance(x, str),
+    "boolean": lambda x: isinstance(x, bool),
+    "integer": lambda x: (isinstance(x, int) and not isinstance(x, bool)) or (isinstance(x, float) and x.is_integer()),
+    "number": lambda x: isinstance(x, (int, float)) and not isinstance(x, bool),
+}
+#: Compiled inline checks per ``properties`` mapping, keyed by id (the mapping is kept alive
+#: beside its checks, so an id is never reused while cached).
+_PROPERTY_CHECKS: dict[int, tuple[Mapping[str, Any], tuple[tuple[str, Any, Callable[[Any], bool] | None], ...]]] = {}
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _inline_check(subschema: Any) -> Callable[[Any], bool] | None:
+    """A predicate that is True only for values ``subschema`` accepts, for flat subschemas
+    (type, string const, pattern, length and numeric bounds); None for anything else.
+
+    False proves nothing: the caller then validates the value with jsonschema itself.
+    """
+    if not isinstance(subschema, dict) or not set(subschema) - _ANNOTATIONS:
+        return None
+    checks: list[Callable[[Any], bool]] = []
+    for keyword, value in subschema.items():
+        if keyword in _ANNOTATIONS:
+            continue
+        if keyword == "type" and isinstance(value, str) and value in _INLINE_TYPES:
+            checks.append(_INLINE_TYPES[value])
+        elif keyword == "const" and isinstance(value, str):
+            checks.append(lambda x, c=value: isinstance(x, str) and x == c)
+        elif keyword == "pattern" and isinstance(value, str):
+            checks.append(lambda x, search=re.compile(value).search: not isinstance(x, str) or search(x) is not None)
+        elif keyword == "minLength" and type(value) is int:
+            checks.append(lambda x, n=value: not isinstance(x, str) or len(x) >= n)
+        elif keyword == "maxLength" and type(value) is int:
+            checks.append(lambda x, n=value: not isinstance(x, str) or len(x) <= n)
+        elif keyword == "minimum" and _is_number(value):
+            checks.append(lambda x, m=value: isinstance(x, bool) or (_is_number(x) and x >= m))
+        elif keyword == "maximum" and _is_number(value):
+            checks.append(lambda x, m=value: isinstance(x, bool) or (_is_number(x) and x <= m))
+        else:
+            return None
+    if len(checks) == 1:
+        return checks[0]
+
+    def check_all(x: Any, checks: tuple[Callable[[Any], bool], ...] = tuple(checks)) -> bool:
+        for check in checks:
+            if not check(x):
+                return False
+        return True
+
+    return check_all
+
+
+def _fast_properties(validator: Any, properties: Mapping[str, Any], instance: Any, schema: Mapping[str, Any]) -> Iterator[ValidationError]:
+    """jsonschema's ``properties`` keyword, with flat subschemas checked inline first.
+
+    The lockstep payloads are a dozen or more flat fields (array strings, scalars); descending
+    into each costs jsonschema a validator copy and a dozen calls, most of a 32-copy round
+    trip's validation time. A value the inline check does not pass is descended into as usual,
+    so every error (and its path) is jsonschema's own.
+    """
+    if not validator.is_type(instance, "object"):
+        return
+    cached = _PROPERTY_CHECKS.get(id(properties))
+    if cached is None or cached[0] is not properties:
+        cached = (properties, tuple((name, sub, _inline_check(sub)) for name, sub in properties.items()))
+        _PROPERTY_CHECKS[id(properties)] = cached
+    for name, subschema, check in cached[1]:
+        if name in instance:
+            value = instance[name]
+            if check is not None and check(value):
+                continue
+            yield from validator.descend(value, subschema, path=name, schema_path=name)
+
+
+#: Draft 2020-12 with the inline ``properties`` above; every other keyword is jsonschema's.
+WireValidator = validators.extend(Draft202012Validator, {"properties": _fast_properties})
 
 
 def _inline_common_refs(node: Any, definitions: Mapping[str, Any]) -> Any:
@@ -158,32 +246,40 @@ def _short(text: str, limit: int = 200) -> str:
 _ARRAY_SEP, _DIM_SEP = ":", "x"
 
 
+#: Wire dtypes and their little-endian numpy forms.
+_WIRE_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in ("uint8", "int32", "int64", "float32", "bool")}
+#: Wire name of each numpy dtype (``dtype.name`` is a slow Python property).
+_DTYPE_NAMES = {np.dtype(name): name for name in _WIRE_DTYPES}
+
+
 def encode_array(array: np.ndarray) -> str:
     """``"<dtype>:<d0>x<d1>...:<base64>"`` of the little-endian bytes (``common.schema.json``)."""
     array = np.asarray(array)
-    little = array.astype(array.dtype.newbyteorder("<"), copy=False)  # tobytes() is C order
-    shape = _DIM_SEP.join(str(d) for d in array.shape)
-    return f"{array.dtype.name}{_ARRAY_SEP}{shape}{_ARRAY_SEP}{base64.b64encode(little.tobytes()).decode('ascii')}"
+    if array.dtype.byteorder == ">":
+        array = array.astype(array.dtype.newbyteorder("<"))
+    name = _DTYPE_NAMES.get(array.dtype) or array.dtype.name
+    shape = _DIM_SEP.join(map(str, array.shape))
+    return f"{name}{_ARRAY_SEP}{shape}{_ARRAY_SEP}{binascii.b2a_base64(array.tobytes(), newline=False).decode('ascii')}"
 
 
 def decode_array(text: str, where: str, dtype: str, shape: Sequence[int | None]) -> np.ndarray:
     """The array in ``text``, checked to be ``dtype`` with ``shape`` (``None`` = any length)."""
-    got_dtype, got_shape, data = text.split(_ARRAY_SEP)
+    got_dtype, dims, data = text.split(_ARRAY_SEP)
     if got_dtype != dtype:
         raise WireError(RejectKind.CONTENT, f"{where}: dtype {got_dtype!r}, expected {dtype!r}")
-    got = array_shape(text)
+    got = tuple(int(d) for d in dims.split(_DIM_SEP)) if dims else ()
     if len(got) != len(shape) or any(want is not None and g != want for g, want in zip(got, shape)):
         want_text = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise WireError(RejectKind.CONTENT, f"{where}: shape {got}, expected {want_text}")
     try:
-        raw = base64.b64decode(data, validate=True)
+        raw = binascii.a2b_base64(data, strict_mode=True)
     except ValueError as exc:
         raise WireError(RejectKind.CONTENT, f"{where}: bad base64 ({exc})") from None
-    np_dtype = np.dtype(dtype).newbyteorder("<")
-    if len(raw) != np_dtype.itemsize * int(np.prod(got, dtype=np.int64)):
+    wire_dtype = _WIRE_DTYPES[dtype]
+    if len(raw) != wire_dtype.itemsize * math.prod(got):
         raise WireError(RejectKind.CONTENT, f"{where}: {len(raw)} bytes do not fill shape {got} of {dtype}")
-    array = np.frombuffer(raw, dtype=np_dtype).reshape(got).astype(dtype)
-    if dtype == "float32" and not np.all(np.isfinite(array)):
+    array = np.frombuffer(raw, dtype=wire_dtype).reshape(got).astype(dtype)
+    if dtype == "float32" and not np.isfinite(array).all():
         raise WireError(RejectKind.CONTENT, f"{where}: non-finite value")
     return array
 
