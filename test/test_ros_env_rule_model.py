@@ -99,8 +99,11 @@ def test_lockstep_over_ros_equals_the_in_process_env(system, ros_client) -> None
 def _wait_rule_model_batches(system, client, batches: int) -> None:
     """Until rule_model_node's diagnostics count ``batches`` accepted transition batches."""
     prefix = f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}"
-    client.wait_for(lambda: latest_counters(system["diagnostics"], prefix).get("transition_batches_accepted") == str(batches),
-                    f"rule_model_node to accept {batches} transition batches", procs=(system["rules"],))
+    try:
+        client.wait_for(lambda: latest_counters(system["diagnostics"], prefix).get("transition_batches_accepted") == str(batches),
+                        f"rule_model_node to accept {batches} transition batches", procs=(system["rules"],))
+    except pytest.fail.Exception as failure:
+        raise AssertionError(f"{failure}\nlatest rule_model_node counters: {latest_counters(system['diagnostics'], prefix)}") from None
 
 
 def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros_client) -> None:
