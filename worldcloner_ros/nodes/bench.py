@@ -1,8 +1,9 @@
 """Env steps per second through the nodes (actions -> env_node -> transitions) beside the same
 core env stepped in-process, for several numbers of env copies.
 
-The ROS side is what policy_node sees: a :class:`RosBatchEnv` in this process drives a real
-env_node process (loopback discovery, private domain id), so each step pays for the action
+The in-process side runs before and after the ROS side and the faster run is kept. The ROS
+side is what policy_node sees: a :class:`RosBatchEnv` in this process drives a real env_node
+process (loopback discovery, private domain id), so each step pays for the action
 encode, the env step, the transition encode + validate, DDS, and the decode + validate on
 the way back. Latency is per lockstep batch step.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -25,7 +27,8 @@ from worldcloner_ros.nodes.codec import NUM_ACTIONS, default_codec
 from worldcloner_ros.nodes.launcher import NodeProcess, private_domain_id
 
 DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"
-DEFAULT_COPIES = (1, 8, 32)
+#: Up to 256 copies: the per-message cost is fixed, so the ratio falls as batches grow.
+DEFAULT_COPIES = (1, 8, 32, 64, 128, 256)
 DEFAULT_BATCHES = 1000
 #: Untimed batches first (caches, DDS matching, allocator).
 WARMUP_BATCHES = 50
@@ -88,11 +91,15 @@ def bench_ros(env_id: str, num_envs: int, batches: int, seed: int, log_dir: Path
 def run_bench(env_id: str, copies: Sequence[int], batches: int, seed: int, log_dir: Path) -> dict[str, Any]:
     rows = []
     for n in copies:
-        local = bench_in_process(env_id, n, batches, seed)
+        # in-process before and after the ROS run, the faster one kept: on a loaded machine a
+        # sub-second run can hit a slow moment, and the ratio should not flatter the wire
+        before = bench_in_process(env_id, n, batches, seed)
         ros = bench_ros(env_id, n, batches, seed, log_dir)
+        local = max(before, bench_in_process(env_id, n, batches, seed), key=lambda r: r["steps_per_s"])
         rows.append({"num_envs": n, "in_process": local, "ros": ros, "ratio": local["steps_per_s"] / ros["steps_per_s"]})
     return {"env_id": env_id, "batches": batches, "seed": seed, "rows": rows,
-            "machine": {"platform": platform.platform(), "python": platform.python_version()},
+            "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+                        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()]},
             "targets": {"ros_steps_per_s": TARGET_STEPS_PER_S, "ratio_at_most": TARGET_RATIO}}
 
 
@@ -112,7 +119,7 @@ def format_table(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="bench_ros", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env-id", default=DEFAULT_ENV, help=f"NovGrid env id (default {DEFAULT_ENV})")
-    parser.add_argument("--copies", type=int, nargs="+", default=list(DEFAULT_COPIES), help="numbers of env copies to measure (default 1 8 32)")
+    parser.add_argument("--copies", type=int, nargs="+", default=list(DEFAULT_COPIES), help="numbers of env copies to measure (default 1 8 32 64 128 256)")
     parser.add_argument("--batches", type=int, default=DEFAULT_BATCHES, help=f"timed lockstep batches per measurement (default {DEFAULT_BATCHES})")
     parser.add_argument("--seed", type=int, default=0, help="env and action seed")
     parser.add_argument("--out", type=Path, default=Path("results/bench_ros.json"), help="results JSON (default results/bench_ros.json)")
