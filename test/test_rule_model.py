@@ -247,3 +247,13 @@ def test_generalise_novelty_carves_the_violating_categorical_slab(generalise: bo
     assert not model.predict(schema.make_state(_lava_front(1, 5, "lava")), FORWARD).outcome.terminated
     assert model.predict(violating, FORWARD).outcome.terminated
     assert RuleModel.from_json(model.to_json()).to_json() == model.to_json()
+
+
+def test_save_is_atomic_and_world_readable(tmp_path) -> None:
+    model = RuleModel(POSE)
+    model.update(pose(1, 1), FORWARD, pose(2, 1), NOTHING)
+    path = tmp_path / "deep" / "rules.json"
+    model.save(path)
+    assert RuleModel.load(path).to_json() == model.to_json()
+    assert path.stat().st_mode & 0o044, "readable by group and others like any file the user writes"
+    assert [p.name for p in path.parent.iterdir()] == ["rules.json"], "no temp file left behind"

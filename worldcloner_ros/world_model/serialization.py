@@ -13,6 +13,9 @@ from typing import Any, Mapping
 import jsonschema
 
 RULE_SET_SCHEMA_FILE = "rule_set.schema.json"
+#: The process umask, read once at import (reading it means setting it: not thread-safe later).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 #: Where the schemas live: the source tree, then a colcon / pip install's share folder.
 SCHEMA_DIRS = (
     Path(__file__).resolve().parents[2] / "msg_schemas",
@@ -52,6 +55,7 @@ def write_atomic(path: str | os.PathLike[str], text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 would make a shipped checkpoint private
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
