@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.experiments.settings import provenance
 from worldcloner_ros.nodes import names
 from worldcloner_ros.nodes.codec import NUM_ACTIONS, default_codec
 from worldcloner_ros.nodes.launcher import NodeProcess, private_domain_id
@@ -97,10 +97,10 @@ def run_bench(env_id: str, copies: Sequence[int], batches: int, seed: int, log_d
         ros = bench_ros(env_id, n, batches, seed, log_dir)
         local = max(before, bench_in_process(env_id, n, batches, seed), key=lambda r: r["steps_per_s"])
         rows.append({"num_envs": n, "in_process": local, "ros": ros, "ratio": local["steps_per_s"] / ros["steps_per_s"]})
-    return {"env_id": env_id, "batches": batches, "seed": seed, "rows": rows,
-            "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()]},
-            "targets": {"ros_steps_per_s": TARGET_STEPS_PER_S, "ratio_at_most": TARGET_RATIO}}
+    result = {"env_id": env_id, "batches": batches, "seed": seed, "rows": rows,
+              "targets": {"ros_steps_per_s": TARGET_STEPS_PER_S, "ratio_at_most": TARGET_RATIO}, **provenance()}
+    result["machine"]["load_average_1_5_15"] = [round(v, 2) for v in os.getloadavg()]
+    return result
 
 
 def format_table(result: dict[str, Any]) -> str:
