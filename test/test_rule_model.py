@@ -1,6 +1,7 @@
 """RuleModel: Algorithm 1's four cases on the paper's examples, effect distributions, JSON."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -247,6 +248,15 @@ def test_generalise_novelty_carves_the_violating_categorical_slab(generalise: bo
     assert not model.predict(schema.make_state(_lava_front(1, 5, "lava")), FORWARD).outcome.terminated
     assert model.predict(violating, FORWARD).outcome.terminated
     assert RuleModel.from_json(model.to_json()).to_json() == model.to_json()
+    if generalise:
+        # the pieces left of the old AABI stay pre-novelty, also across a save/load: another
+        # changed context (lava seen facing right from a different front colour would be one;
+        # here: the empty cells start to kill too) is carved in its turn
+        restored = RuleModel.from_json(model.to_json())
+        restored.generalise_novelty = True
+        restored.update(schema.make_state(_lava_front(2, 2, "empty")), FORWARD, schema.make_state(_lava_front(3, 2, "empty")), Outcome(terminated=True))
+        assert restored.predict(schema.make_state(_lava_front(5, 5, "empty")), FORWARD).outcome.terminated
+        assert not restored.predict(schema.make_state(_lava_front(1, 5, "lava")), FORWARD).outcome.terminated
 
 
 def test_save_is_atomic_and_world_readable(tmp_path) -> None:
@@ -255,5 +265,7 @@ def test_save_is_atomic_and_world_readable(tmp_path) -> None:
     path = tmp_path / "deep" / "rules.json"
     model.save(path)
     assert RuleModel.load(path).to_json() == model.to_json()
-    assert path.stat().st_mode & 0o044, "readable by group and others like any file the user writes"
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask, "created like any file the user writes (not mkstemp's 0600)"
     assert [p.name for p in path.parent.iterdir()] == ["rules.json"], "no temp file left behind"

@@ -5,8 +5,9 @@ seeded NovGridBatch random-policy stream (half through ``update``, half through 
 ``update_batch``, so both paths are pinned; LavaHurts with its novelty injected mid-stream
 and the model's evidence forgotten there, as the lifecycle does) and must reproduce the
 committed rule-set JSON byte for byte, and the committed sequence of (case, rule id) update
-results. The golden files were written by the rule model of commit 2af2742, before its speed work;
-regenerate them only for an intended behaviour change:
+results. The golden files were written by the rule model of commit 2af2742, before its speed work
+(rewritten once since, only to add the serialised pre-novelty marks, "prior": rules, AABIs,
+counts and the update results unchanged); regenerate them only for an intended behaviour change:
 ``PYTHONPATH=. .venv/bin/python test/test_rule_model_golden.py --write``.
 """
 

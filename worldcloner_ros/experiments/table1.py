@@ -155,8 +155,12 @@ def run_all(specs: Iterable[RunSpec], runs_dir: Path, checkpoint_for: Any = ship
 
 def _same_run(record: dict[str, Any], spec: RunSpec) -> bool:
     """A stored run counts as done when its spec and adaptation settings are the current ones."""
-    stored = record.get("adaptation")
-    return record.get("spec") == asdict(spec) and stored is not None and AdaptationConfig.from_json(stored) == setting(spec.setting)
+    if record.get("spec") != asdict(spec):
+        return False
+    try:
+        return AdaptationConfig.from_json(record["adaptation"]) == setting(spec.setting)
+    except (KeyError, TypeError, ValueError):  # a config of an older code version: redo the run
+        return False
 
 
 def load_runs(runs_dir: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:

@@ -155,7 +155,6 @@ class RuleModelServer:
         """Persist atomically if the rules (or, with ``force``, the learning switch) changed."""
         if self.state_file is None or (not force and self.model.version == self._saved_version):
             return False
-        self.state_file.parent.mkdir(parents=True, exist_ok=True)
         self.model.save(self.state_file)
         write_atomic(_mode_file(self.state_file), json.dumps({"learning": bool(self.model.learning)}))
         self._saved_version = self.model.version

@@ -10,6 +10,7 @@ from typing import Any, Callable, Sequence
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy._rclpy_pybind11 import RCLError  # rclpy exposes its C errors only here
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
@@ -94,7 +95,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, threads
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
+    except RCLError:
         # SIGINT/SIGTERM shut the context down; an executor thread that was building its wait
         # set at that moment raises RCLError ("context is not valid"): that is the shutdown too
         if rclpy.ok():

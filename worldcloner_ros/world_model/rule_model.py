@@ -482,6 +482,7 @@ class RuleModel:
             for other in absorbed:
                 for e, count in other.counts.items():
                     box.counts[e] = box.counts.get(e, 0) + count
+                box.prior = box.prior and other.prior  # a merge stays pre-novelty only if both were
                 self._remove_box(other)
             index.reshape(box, interval)
             return self._credit(box, effect, UpdateCase.RELAXATION)
@@ -551,7 +552,9 @@ class RuleModel:
         direction, what is carried, the kind, colour and state of the cell in front; ordinal
         ranges kept whole) moves to the rule of the observed effect. The rest of the AABI
         stays with its rule as disjoint pieces, still pre-novelty, so another context that
-        changed is carved in its turn.
+        changed is carved in its turn. This comes before the stochastic-rule path: after
+        ``forget_evidence`` a pre-novelty point has no evidence of its own, so a new effect
+        there is read as the world's change, not as an effect distribution.
         """
         masks, point = box.interval.masks, Interval.point(self.space, s).masks
         slab = list(masks)
@@ -678,7 +681,7 @@ class RuleModel:
                 "action": ACTION_NAMES[rule.action],
                 "effects": [dict(e.to_json(self.schema, self.space), count=rule.counts[e]) for e in effects],
                 "precondition": [
-                    {"interval": box.interval.to_json(), "counts": [box.counts.get(e, 0) for e in effects]}
+                    {"interval": box.interval.to_json(), "counts": [box.counts.get(e, 0) for e in effects]} | ({"prior": True} if box.prior else {})
                     for box in rule.boxes
                 ],
             })
@@ -714,7 +717,7 @@ class RuleModel:
                 if clash:
                     raise ValueError(f"rule {rule.id}: AABI {interval.to_json()} overlaps an AABI of rule {clash[0].rule.id} for the same action; AABIs of one action must be disjoint")
                 counts = {e: int(c) for e, c in zip(effects, spec["counts"]) if c}
-                model._add_box(rule, PreconditionBox(interval, rule, counts))
+                model._add_box(rule, PreconditionBox(interval, rule, counts, prior=spec.get("prior", False)))
         model.version = int(data["version"])
         model._next_rule_id = int(data["next_rule_id"])
         return model

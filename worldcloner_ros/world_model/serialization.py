@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import sys
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
@@ -13,9 +13,6 @@ from typing import Any, Mapping
 import jsonschema
 
 RULE_SET_SCHEMA_FILE = "rule_set.schema.json"
-#: The process umask, read once at import (reading it means setting it: not thread-safe later).
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 #: Where the schemas live: the source tree, then a colcon / pip install's share folder.
 SCHEMA_DIRS = (
     Path(__file__).resolve().parents[2] / "msg_schemas",
@@ -46,17 +43,18 @@ def write_atomic(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` to a temp file beside ``path``, fsync, then rename over it.
 
     A reader (or a restart after kill -9) sees the old file or the new one, never half of one.
+    The temp file is created like any file (mode 0666 less the umask), not mkstemp's 0600.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(8)}.tmp")
+    fd = os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 would make a shipped checkpoint private
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
