@@ -111,6 +111,8 @@ def _action_text(actions: list[int] | str | None = None, **fields: object) -> st
     (_action_text(env_id="MiniGrid-Empty-5x5-v0"), RejectKind.ENV_ID, "unknown env id 'MiniGrid-Empty-5x5-v0'"),
     (_action_text(seq=-1), RejectKind.SCHEMA_INVALID, "field seq"),
     (_action_text(extra=1), RejectKind.SCHEMA_INVALID, "extra"),
+    (_action_text().replace('"seq": 1', '"seq": NaN'), RejectKind.MALFORMED_JSON, "NaN is not a JSON number"),
+    (_action_text().replace('"seq": 1', '"seq": -Infinity'), RejectKind.MALFORMED_JSON, "-Infinity is not a JSON number"),
 ])
 def test_bad_action_batches_name_what_was_wrong(codec: Codec, text: str, kind: RejectKind, message: str) -> None:
     with pytest.raises(WireError, match=message) as info:

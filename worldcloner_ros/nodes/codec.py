@@ -113,16 +113,21 @@ class Codec:
         """Stamp ``"schema"``, validate and serialise (a failure here is a bug in the sender)."""
         stamped = {"schema": f"{name}/{WIRE_VERSION}", **payload}
         self.validate(name, stamped)
-        return json.dumps(stamped, separators=(",", ":"))
+        return json.dumps(stamped, separators=(",", ":"), allow_nan=False)
 
     def decode(self, name: str, text: str) -> dict[str, Any]:
         """Parse and validate a received ``name`` payload."""
         try:
-            payload = json.loads(text)
-        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+            payload = json.loads(text, parse_constant=_reject_constant)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError) as exc:
             raise WireError(RejectKind.MALFORMED_JSON, f"{name}/{WIRE_VERSION}: malformed JSON ({exc})") from None
         self.validate(name, payload)
         return payload
+
+
+def _reject_constant(name: str) -> Any:
+    """NaN and +-Infinity are not JSON (RFC 8259); Python's parser accepts them unless told."""
+    raise ValueError(f"{name} is not a JSON number")
 
 
 # -- validation ------------------------------------------------------------------------------
