@@ -239,13 +239,17 @@ def markdown(table: dict[str, Any]) -> str:
 
 
 def compact_markdown(table: dict[str, Any]) -> str:
-    """The README's short form: steps to adapt and asymptote, ours beside the paper's."""
-    lines = ["| novelty | method | real steps to adapt (AE @0.95) ours / paper | gap-normalised AE to the paper's asymptote | asymptotic ours / paper "
+    """The README's short form: steps to adapt and asymptote, ours beside the paper's.
+
+    Steps to adapt are counted to 95% of the paper's asymptote, not of the run's own: a run
+    capped before it recovered has a low asymptote whose 95% it "reaches" at once.
+    """
+    lines = ["| novelty | method | real steps to adapt: ours (to 95% of the paper's asymptote) / paper's AE | gap-normalised AE to the paper's asymptote | asymptotic ours / paper "
              "| pre-novelty ours / paper | detection delay | seeds |", "|" + "---|" * 8]
     for novelty, name, paper_name, row, paper in _rows(table):
         lines.append(" | ".join([
             f"| {novelty}", f"{name} ({paper_name})",
-            f"{_fmt(row['adaptive_efficiency'])} / {_paper(paper['adaptive_efficiency'])}",
+            f"{_fmt(row['adaptive_efficiency_paper_asymptote'])} / {_paper(paper['adaptive_efficiency'])}",
             _fmt(row["gap_normalised_efficiency_paper_asymptote"]),
             f"{_fmt(row['asymptotic'], 3)} / {_paper(paper['asymptotic'], 3)}",
             f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
