@@ -119,7 +119,9 @@ def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros
     assert injection["novelty_injected"] and not injection["already_injected"]
     system["twin"].inject_novelty()
     for batches in range(1, DETECT_WITHIN + 1):
-        batch, _ = _drive(system, 1, pace=False)[0]
+        # paced every PACE batches like the rest: a rule model starved of CPU must not fall
+        # more than the topic's depth behind, or DDS drops batches and the exact counts below fail
+        batch, _ = _drive(system, 1, pace=batches % PACE == 0)[0]
         assert batch.novelty_injected
         if system["novelty"]:
             break
