@@ -208,19 +208,15 @@ class _ActionIndex:
         """AABIs with no separating axis from ``interval``, by slot."""
         return [self.slots[i] for i in bits_of(self.overlap_bits(interval.masks))]
 
-    def growth(self, state_bits: np.ndarray) -> np.ndarray:
-        """(slots,) how many states each slot's AABI would newly cover, relaxed to the state.
-
-        Free slots give meaningless values; callers pick the slots of their candidates.
-        """
-        count = len(self.slots)
+    def growth(self, state_bits: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """How many states each of ``slots``' AABIs would newly cover, relaxed to the state."""
         ordinal_bits = state_bits[self.ordinal_axes, None]
         categorical_bits = state_bits[self.categorical_axes, None]
-        width = np.empty((len(state_bits), count))
+        width = np.empty((len(state_bits), len(slots)))
         split = len(self.ordinal_axes)
-        width[:split] = np.maximum(self.hi[:, :count], ordinal_bits) - np.minimum(self.lo[:, :count], ordinal_bits) + 1
-        width[split:] = self.category_widths[:, :count] + (((self.category_masks[:, :count] >> categorical_bits) & 1) ^ 1)
-        return width.prod(axis=0) - self.volume[:count]
+        width[:split] = np.maximum(self.hi[:, slots], ordinal_bits) - np.minimum(self.lo[:, slots], ordinal_bits) + 1
+        width[split:] = self.category_widths[:, slots] + (((self.category_masks[:, slots] >> categorical_bits) & 1) ^ 1)
+        return width.prod(axis=0) - self.volume[slots]
 
     def boxes(self) -> list[PreconditionBox]:
         return [box for box in self.slots if box is not None]
@@ -471,7 +467,7 @@ class RuleModel:
         if not slots:
             return None
         candidates = np.array(slots, dtype=np.intp)
-        growth = index.growth(np.array(s, dtype=np.int64) - self._lows)[candidates]
+        growth = index.growth(np.array(s, dtype=np.int64) - self._lows, candidates)
         point = Interval.point(self.space, s)
         for slot in candidates[np.argsort(growth, kind="stable")[:RELAX_CANDIDATES]].tolist():
             box = index.slots[slot]
