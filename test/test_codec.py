@@ -11,9 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
-from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
 from worldcloner_ros.nodes.codec import (
-    NUM_ACTIONS,
     ActionBatch,
     Codec,
     EnvReset,
@@ -21,13 +20,12 @@ from worldcloner_ros.nodes.codec import (
     RejectKind,
     TransitionBatch,
     WireError,
-    _inline_check,
     decode_array,
     default_codec,
     encode_array,
-    schema_dir,
 )
 from worldcloner_ros.nodes.env_server import LockstepEnvServer
+from worldcloner_ros.schemas import _inline_check, schema_dir
 
 ENV_ID = "NovGrid-LavaProof-8x8-v0"  # lava is deadly pre-novelty: random walks end episodes often
 NUM_ENVS = 6
@@ -225,14 +223,14 @@ def test_inline_property_checks_give_exactly_jsonschemas_errors(codec: Codec, tr
             payload[key] = data.draw(_edge_values)
         else:
             payload.pop(key, None)
-    fast, plain = codec._validator(name), Draft202012Validator(codec.schema(name))
+    fast, plain = codec.schemas.validator(name), Draft202012Validator(codec.schema(name))
     assert _errors(fast, payload) == _errors(plain, payload)
 
 
 def test_inline_checks_pass_every_valid_payload_without_jsonschemas_descent(codec: Codec, traffic, monkeypatch: pytest.MonkeyPatch) -> None:
     """The speed-up is real: a valid lockstep payload's flat fields never reach ``descend``."""
     _, texts, _ = traffic
-    validator = codec._validator("transition_batch")
+    validator = codec.schemas.validator("transition_batch")
     monkeypatch.setattr(type(validator), "descend", lambda *a, **k: pytest.fail("descended into a flat field"))
     codec.validate("transition_batch", json.loads(texts[1]))
 

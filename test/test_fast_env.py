@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from minigrid.core.actions import Actions
 
-from worldcloner_ros.envs import ENV_IDS, extract_state, minigrid_reward, render_observation
+from worldcloner_ros.envs import ENV_IDS, NUM_ACTIONS, extract_state, minigrid_reward, render_observation
 from worldcloner_ros.envs.fast import FastCopy, NovGridBatch
 from worldcloner_ros.envs.novgrid import SINGLE_COLUMN_SPLIT
 
@@ -18,7 +18,6 @@ LAVA_PROOF = "NovGrid-LavaProof-8x8-v0"
 EAST = 0
 LAVA_SHORTCUT_CELLS = 5
 MAX_STEPS_8X8 = 640
-NUM_ACTIONS = len(Actions)
 #: Actions a DoorKey plan may use (no drop: keeps the BFS small; no done: it does nothing).
 PLAN_ACTIONS = (Actions.left, Actions.right, Actions.forward, Actions.pickup, Actions.toggle)
 RANDOM_STEPS = 1_500

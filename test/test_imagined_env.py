@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 
 from worldcloner_ros.agent import ImaginedEnv, ImaginedVecEnv, NoRuleChoice, StartState
-from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
 from worldcloner_ros.world_model import RuleModel
 
-NUM_ACTIONS = 7
 COPIES = 16
 TEST_EPISODES = 12
 

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from worldcloner_ros.envs import NovGridBatch
-from worldcloner_ros.nodes.codec import NUM_ACTIONS, ActionBatch, RejectKind, WireError, default_codec
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
+from worldcloner_ros.nodes.codec import ActionBatch, RejectKind, WireError, default_codec
 from worldcloner_ros.nodes.env_server import LockstepEnvServer
 from worldcloner_ros.nodes.rule_server import MODE_SUFFIX, RuleModelServer
 

@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 from minigrid.core.world_object import Door, Key
 
-from worldcloner_ros.envs import ENV_IDS, extract_layout, extract_state
+from worldcloner_ros.envs import ENV_IDS, NUM_ACTIONS, extract_layout, extract_state
 from worldcloner_ros.envs.renderer import process_vis, render_observation
 
 #: Random reachable states compared per env (four envs: >= 10,000 in all).
 STATES_PER_ENV = 2_600
 #: Random-walk steps between re-scrambles of a DoorKey layout.
 WALK_STEPS = 12
-NUM_ACTIONS = 7
 
 
 def scramble_doorkey(env: gym.Env, rng: np.random.Generator) -> None:

@@ -13,9 +13,9 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from conftest import LockstepDriver, latest_counters
-from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
 from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import NUM_ACTIONS, default_codec
+from worldcloner_ros.nodes.codec import default_codec
 from worldcloner_ros.world_model import RuleModel
 
 pytestmark = pytest.mark.ros

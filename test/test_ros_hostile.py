@@ -17,8 +17,9 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
 from conftest import LockstepDriver, latest_counters
+from worldcloner_ros.envs import NUM_ACTIONS
 from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import NUM_ACTIONS, decode_array, default_codec, encode_array
+from worldcloner_ros.nodes.codec import decode_array, default_codec, encode_array
 
 pytestmark = pytest.mark.ros
 

@@ -20,9 +20,9 @@ from std_srvs.srv import Trigger
 from conftest import latest_counters
 from worldcloner_ros.agent import PPOConfig, WorldClonerAgent
 from worldcloner_ros.agent.lifecycle import META_FILE, POLICY_FILE, RULES_FILE
-from worldcloner_ros.envs import NovGridBatch, Outcome
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch, Outcome
 from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import NUM_ACTIONS, WireError, default_codec
+from worldcloner_ros.nodes.codec import WireError, default_codec
 from worldcloner_ros.nodes.topdown import TILE_PX
 from worldcloner_ros.world_model import RuleModel
 

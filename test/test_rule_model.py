@@ -8,7 +8,7 @@ import pytest
 
 from worldcloner_ros.envs import Feature, FeatureKind, FeatureSchema, Outcome, doorkey_schema
 from worldcloner_ros.envs.features import DIRECTIONS, navigation_schema
-from worldcloner_ros.experiments.rule_accuracy import random_transitions
+from worldcloner_ros.envs.streams import random_transitions
 from worldcloner_ros.world_model import UNCHANGED, FrozenModelError, RuleModel, UpdateCase
 
 TOGGLE, FORWARD, LEFT = 5, 2, 0
@@ -189,8 +189,8 @@ def test_json_round_trip_is_loss_free(tmp_path) -> None:
 
 @pytest.mark.parametrize("mutate, message", [
     (lambda d: d.update(schema="rule_set/2"), "schema"),
-    (lambda d: d["rules"][0].update(action="jump"), "rules/0/action"),
-    (lambda d: d["rules"][0]["effects"][0].update(count=0), "rules/0/effects/0/count"),
+    (lambda d: d["rules"][0].update(action="jump"), r"rules\[0\]\.action"),
+    (lambda d: d["rules"][0]["effects"][0].update(count=0), r"rules\[0\]\.effects\[0\]\.count"),
     (lambda d: d["rules"][0]["precondition"][0]["interval"].update(carrying=["green key"]), "unknown value 'green key'"),
     (lambda d: d["rules"][1].update(precondition=d["rules"][0]["precondition"], action=d["rules"][0]["action"]), "overlaps"),
 ])

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import pytest
 
-from worldcloner_ros.experiments.rule_accuracy import random_transitions
+from worldcloner_ros.envs.streams import random_transitions
 from worldcloner_ros.world_model import RuleModel, UpdateResult
 
 GOLDEN_DIR = Path(__file__).parent / "data" / "rule_model_golden"

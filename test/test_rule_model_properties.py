@@ -7,7 +7,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from worldcloner_ros.envs import ENV_IDS
-from worldcloner_ros.experiments.rule_accuracy import TransitionStream, prediction_errors, random_transitions
+from worldcloner_ros.envs.streams import TransitionStream, random_transitions
+from worldcloner_ros.experiments.rule_accuracy import prediction_errors
 from worldcloner_ros.world_model import RuleModel, UpdateCase
 
 #: Passes over one stream within which a deterministic stream must be fully explained.

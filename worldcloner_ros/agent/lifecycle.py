@@ -31,8 +31,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from worldcloner_ros.agent.imagined_env import NoRuleChoice, StartState, WorldModelLike
 from worldcloner_ros.agent.policy import PPOConfig, make_ppo
-from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchStepLike, BatchVecEnv, ImaginedVecEnv, MixedVecEnv, imagined_copies
-from worldcloner_ros.envs import Outcome
+from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchVecEnv, ImaginedVecEnv, MixedVecEnv, imagined_copies
+from worldcloner_ros.envs import BatchStep, Outcome
 from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel, UpdateCase
 
@@ -236,7 +236,7 @@ class WorldClonerAgent:
         if hasattr(self.rule_model, "learning"):
             self.rule_model.learning = on
 
-    def _on_real_transitions(self, step: BatchStepLike) -> None:
+    def _on_real_transitions(self, step: BatchStep) -> None:
         """Every real batch step: learn rules, check for novelty, remember imagination starts."""
         learn = self._in_process and self.phase is not Phase.DEPLOY
         for i in range(len(step.actions)):

@@ -19,13 +19,13 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
+from worldcloner_ros.envs import NUM_ACTIONS
+
 #: Egocentric view: MiniGrid's agent_view_size x agent_view_size x (object, colour, state).
 VIEW_SIZE = 7
 OBS_CHANNELS = 3
 #: Largest code in MiniGrid's encoding (object index 10 = agent); bounds the observation space.
 MAX_ENCODING_CODE = 10
-#: MiniGrid's action set (left, right, forward, pickup, drop, toggle, done).
-NUM_ACTIONS = 7
 EMBEDDING_DIM = 64
 HEAD_UNITS = 64
 

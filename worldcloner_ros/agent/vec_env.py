@@ -22,28 +22,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 
 from worldcloner_ros.agent.imagined_env import NoRuleChoice, StartSampler, StartState, imagined_step
 from worldcloner_ros.agent.policy import action_space, observation_space
-from worldcloner_ros.envs import Outcome, derive_features, render_observation, stack_states
+from worldcloner_ros.envs import BatchStep, Outcome, derive_features, render_observation, stack_states
 from worldcloner_ros.metrics import EpisodeLog
 
 LAVA = OBJECT_TO_IDX["lava"]
-
-
-class BatchStepLike(Protocol):
-    """The fields of ``envs.BatchStep`` the agent reads (see docs/interfaces.md)."""
-
-    prior_states: np.ndarray
-    actions: np.ndarray
-    next_states: np.ndarray
-    terminated: np.ndarray
-    goal_reached: np.ndarray
-    truncated: np.ndarray
-    rewards: np.ndarray
-    obs: np.ndarray
-    terminal_obs: np.ndarray
-    episode_returns: np.ndarray
-    episode_lengths: np.ndarray
-    step_index: np.ndarray
-    prior_layouts: Sequence[Any]
 
 
 class BatchEnvLike(Protocol):
@@ -56,10 +38,10 @@ class BatchEnvLike(Protocol):
 
     def reset(self, seed: int | None = None) -> np.ndarray: ...
 
-    def step(self, actions: np.ndarray) -> BatchStepLike: ...
+    def step(self, actions: np.ndarray) -> BatchStep: ...
 
 
-TransitionListener = Callable[[BatchStepLike], None]
+TransitionListener = Callable[[BatchStep], None]
 
 
 class _FixedVecEnv(VecEnv):
@@ -117,7 +99,7 @@ class BatchVecEnv(_FixedVecEnv):
             }
         return step.obs, np.asarray(step.rewards, dtype=np.float32), dones, infos
 
-    def _log_episodes(self, step: BatchStepLike, dones: np.ndarray) -> None:
+    def _log_episodes(self, step: BatchStep, dones: np.ndarray) -> None:
         """Log finished episodes; "shortcut" = the episode stood on lava at least once."""
         x, y = self.batch.schema.index("agent_x"), self.batch.schema.index("agent_y")
         for i, layout in enumerate(step.prior_layouts):

@@ -18,7 +18,9 @@ from worldcloner_ros.envs.features import (
 )
 from worldcloner_ros.envs.fast import BatchStep, FastCopy, NovGridBatch
 from worldcloner_ros.envs.novgrid import (
+    ACTION_NAMES,
     ENV_IDS,
+    NUM_ACTIONS,
     DoorKeyChangeEnv,
     Dynamics,
     EmptyNovEnv,
@@ -27,6 +29,7 @@ from worldcloner_ros.envs.novgrid import (
     LavaShortcutMazeEnv,
     NovGridEnv,
     NoveltySchedule,
+    NoveltySwitch,
     register_envs,
 )
 from worldcloner_ros.envs.renderer import ViewRenderer, render_observation
@@ -35,10 +38,12 @@ from worldcloner_ros.envs.symbolic import derive_features, extract_layout, extra
 register_envs()
 
 __all__ = [
+    "ACTION_NAMES",
     "BatchStep",
     "FastCopy",
     "NovGridBatch",
     "ENV_IDS",
+    "NUM_ACTIONS",
     "STATE_DTYPE",
     "DoorKeyChangeEnv",
     "Dynamics",
@@ -52,6 +57,7 @@ __all__ = [
     "Layout",
     "NovGridEnv",
     "NoveltySchedule",
+    "NoveltySwitch",
     "ObjectSlot",
     "Outcome",
     "StateIndex",

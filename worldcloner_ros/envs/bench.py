@@ -14,7 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
-from worldcloner_ros.envs.fast import NUM_ACTIONS, FastCopy, NovGridBatch
+from worldcloner_ros.envs.fast import FastCopy, NovGridBatch
+from worldcloner_ros.envs.novgrid import NUM_ACTIONS
 from worldcloner_ros.envs.novgrid import ENV_IDS
 
 DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"

@@ -21,7 +21,7 @@ from minigrid.core.actions import Actions
 from minigrid.core.constants import COLOR_TO_IDX
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Layout
-from worldcloner_ros.envs.novgrid import ENV_IDS, Dynamics, NovGridEnv, NoveltySchedule
+from worldcloner_ros.envs.novgrid import ENV_IDS, NUM_ACTIONS, Dynamics, NovGridEnv, NoveltySchedule, NoveltySwitch, NoveltySwitched, action_range_error
 from worldcloner_ros.envs.renderer import ViewRenderer
 from worldcloner_ros.envs.symbolic import (
     CARRY_NOTHING,
@@ -42,7 +42,6 @@ from worldcloner_ros.envs.symbolic import (
 )
 
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, DONE = (int(a) for a in Actions)
-NUM_ACTIONS = len(Actions)
 NUM_DIRECTIONS = 4
 #: Cell types the agent may always walk onto (an open door is checked separately).
 _WALKABLE = frozenset((EMPTY, GOAL, LAVA))
@@ -215,7 +214,7 @@ class BatchStep:
         return self.terminated | self.truncated
 
 
-class NovGridBatch:
+class NovGridBatch(NoveltySwitched):
     """N copies of a NovGrid env in lockstep with one global novelty switch and auto-reset."""
 
     def __init__(
@@ -232,36 +231,21 @@ class NovGridBatch:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         self.env_id = env_id
         self.num_envs = num_envs
-        self.schedule = NoveltySchedule(novelty_episode, novelty_step)
-        self._copies = [FastCopy(ENV_IDS[env_id]()) for _ in range(num_envs)]
-        self._env_class = ENV_IDS[env_id]
+        env_class = ENV_IDS[env_id]
+        self.novelty = NoveltySwitch(env_class.PRE_NOVELTY, env_class.POST_NOVELTY, NoveltySchedule(novelty_episode, novelty_step))
+        self._copies = [FastCopy(env_class()) for _ in range(num_envs)]
         self.schema: FeatureSchema = self._copies[0].schema
         self._seed = seed
-        self.novelty_injected = False
         self.total_steps = 0
         self.total_episodes = 0
         view = self._copies[0].env.agent_view_size
         self._obs_shape = (num_envs, view, view, 3)
         self.states = np.zeros((num_envs, len(self.schema)), dtype=STATE_DTYPE)
         self._started = False
-        self._inject_if_due()
-
-    @property
-    def dynamics(self) -> Dynamics:
-        """The dynamics every copy follows now."""
-        return self._env_class.POST_NOVELTY if self.novelty_injected else self._env_class.PRE_NOVELTY
 
     @property
     def layouts(self) -> list[Layout]:
         return [c.layout for c in self._copies]
-
-    def inject_novelty(self) -> None:
-        """Switch every copy to the post-novelty dynamics from the next step on (idempotent)."""
-        self.novelty_injected = True
-
-    def _inject_if_due(self) -> None:
-        if not self.novelty_injected and self.schedule.due(self.total_steps, self.total_episodes):
-            self.inject_novelty()
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Start a new episode in every copy; copy i is seeded ``seed + i``. Returns obs (N, V, V, 3).
@@ -286,10 +270,10 @@ class NovGridBatch:
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs,) or actions.dtype.kind not in "iu":
             raise ValueError(f"actions must be an int array of shape ({self.num_envs},), got {actions.dtype} {actions.shape}")
+        error = action_range_error(actions)
+        if error is not None:
+            raise ValueError(error)
         action_list = actions.tolist()
-        for i, action in enumerate(action_list):
-            if not 0 <= action < NUM_ACTIONS:
-                raise ValueError(f"action {action} out of range 0..{NUM_ACTIONS - 1} for env copy {i}")
         dynamics = self.dynamics
         prior_states, prior_layouts = self.states, self.layouts
         n = self.num_envs
@@ -320,7 +304,7 @@ class NovGridBatch:
         self.total_steps += n
         self.total_episodes += len(ended)
         novelty_this_step = self.novelty_injected
-        self._inject_if_due()
+        self.novelty.update(self.total_steps, self.total_episodes)
         index = np.array(counters, dtype=np.int64)
         return BatchStep(
             prior_states, actions.astype(np.int64), next_states, terminated,

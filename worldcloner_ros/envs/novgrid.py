@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar, SupportsFloat
 
+import numpy as np
 from minigrid.core.actions import Actions
 from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
@@ -24,6 +25,20 @@ from minigrid.core.world_object import Door, Goal, Key, Lava, Wall
 from minigrid.minigrid_env import MiniGridEnv
 
 from worldcloner_ros.envs.features import FeatureSchema, doorkey_schema, navigation_schema
+
+#: MiniGrid's discrete actions (left, right, forward, pickup, drop, toggle, done), code = index.
+ACTION_NAMES: tuple[str, ...] = tuple(a.name for a in Actions)
+#: Every env here takes actions 0..NUM_ACTIONS-1.
+NUM_ACTIONS = len(ACTION_NAMES)
+
+
+def action_range_error(actions: np.ndarray) -> str | None:
+    """What is wrong with the first action outside 0..NUM_ACTIONS-1 (naming its env copy), or
+    None when every one is an action."""
+    bad = np.flatnonzero((actions < 0) | (actions >= NUM_ACTIONS))
+    if len(bad) == 0:
+        return None
+    return f"action {int(actions[bad[0]])} out of range 0..{NUM_ACTIONS - 1} for env copy {int(bad[0])}"
 
 #: Side length of every NovGrid env (walls included).
 GRID_SIZE = 8
@@ -81,6 +96,49 @@ class NoveltySchedule:
         return by_episode or by_step
 
 
+class NoveltySwitch:
+    """The world's one novelty switch: the dynamics before and after it flips, and when (on
+    demand or by the schedule). The reference env and the fast batch env each hold one."""
+
+    def __init__(self, pre: Dynamics, post: Dynamics, schedule: NoveltySchedule) -> None:
+        self.pre, self.post, self.schedule = pre, post, schedule
+        self.injected = False
+        self.update(0, 0)
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """The dynamics in force now."""
+        return self.post if self.injected else self.pre
+
+    def inject(self) -> None:
+        """Switch to the post-novelty dynamics from the next step on (idempotent)."""
+        self.injected = True
+
+    def update(self, total_steps: int, total_episodes: int) -> None:
+        """Inject if the schedule is due at these totals (checked after every step)."""
+        if not self.injected and self.schedule.due(total_steps, total_episodes):
+            self.inject()
+
+
+class NoveltySwitched:
+    """The novelty interface of an env that holds a :class:`NoveltySwitch` as ``novelty``."""
+
+    novelty: NoveltySwitch
+
+    @property
+    def novelty_injected(self) -> bool:
+        return self.novelty.injected
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """The dynamics in force now."""
+        return self.novelty.dynamics
+
+    def inject_novelty(self) -> None:
+        """Switch to the post-novelty dynamics from the next step on (idempotent)."""
+        self.novelty.inject()
+
+
 class NoveltyDoor(Door):
     """A locked door whose required key colour is the env's current :class:`Dynamics`.
 
@@ -99,7 +157,7 @@ class NoveltyDoor(Door):
         return True
 
 
-class NovGridEnv(MiniGridEnv):
+class NovGridEnv(NoveltySwitched, MiniGridEnv):
     """MiniGrid env with one novelty switch between ``PRE_NOVELTY`` and ``POST_NOVELTY``."""
 
     PRE_NOVELTY: ClassVar[Dynamics] = Dynamics()
@@ -114,8 +172,7 @@ class NovGridEnv(MiniGridEnv):
         max_steps: int | None = None,
         **kwargs: Any,
     ) -> None:
-        self.schedule = NoveltySchedule(novelty_episode, novelty_step)
-        self.novelty_injected = False
+        self.novelty = NoveltySwitch(self.PRE_NOVELTY, self.POST_NOVELTY, NoveltySchedule(novelty_episode, novelty_step))
         self.total_steps = 0
         self.total_episodes = 0
         super().__init__(
@@ -125,25 +182,11 @@ class NovGridEnv(MiniGridEnv):
             see_through_walls=False,
             **kwargs,
         )
-        self._inject_if_due()
 
     @property
     def feature_schema(self) -> FeatureSchema:
         """The schema of this env's symbolic state (each env class names its own)."""
         raise NotImplementedError(f"{type(self).__name__} defines no feature_schema")
-
-    @property
-    def dynamics(self) -> Dynamics:
-        """The dynamics in force now."""
-        return self.POST_NOVELTY if self.novelty_injected else self.PRE_NOVELTY
-
-    def inject_novelty(self) -> None:
-        """Switch to the post-novelty dynamics from the next step on (idempotent)."""
-        self.novelty_injected = True
-
-    def _inject_if_due(self) -> None:
-        if not self.novelty_injected and self.schedule.due(self.total_steps, self.total_episodes):
-            self.inject_novelty()
 
     def step(self, action: int) -> tuple[dict[str, Any], SupportsFloat, bool, bool, dict[str, Any]]:
         front = self.grid.get(*self.front_pos)
@@ -151,9 +194,8 @@ class NovGridEnv(MiniGridEnv):
         if action == Actions.forward and isinstance(front, Lava) and not self.dynamics.lava_deadly:
             terminated = False  # harmless lava: the agent stands on it and the episode goes on
         self.total_steps += 1
-        if terminated or truncated:
-            self.total_episodes += 1
-        self._inject_if_due()
+        self.total_episodes += int(terminated or truncated)
+        self.novelty.update(self.total_steps, self.total_episodes)
         return obs, reward, terminated, truncated, info
 
 

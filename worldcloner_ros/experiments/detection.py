@@ -19,7 +19,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from worldcloner_ros.experiments.rule_accuracy import git_commit, random_transitions
+from worldcloner_ros.experiments.provenance import git_commit
+from worldcloner_ros.envs.streams import random_transitions
 from worldcloner_ros.world_model import DEFAULT_N, NoveltyDetector, RuleModel
 
 NOVELTY_ENVS = ("NovGrid-DoorKeyChange-8x8-v0", "NovGrid-LavaProof-8x8-v0", "NovGrid-LavaHurts-8x8-v0")
@@ -131,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     report = {
         "schema": "detection_results/1",
         "seed": args.seed,
-        "git_commit": git_commit(),
+        "git_commit": git_commit()[0],
         "policy": "uniform random",
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "wall_s": round(time.time() - started, 1),

@@ -20,7 +20,8 @@ from tqdm import tqdm
 from worldcloner_ros.agent import PPOConfig, WorldClonerAgent
 from worldcloner_ros.agent.lifecycle import META_FILE
 from worldcloner_ros.envs import NovGridBatch
-from worldcloner_ros.experiments.settings import NOVELTIES, PRETRAIN_TARGETS, PRETRAIN_WINDOW, env_id, provenance, shipped_checkpoint
+from worldcloner_ros.experiments.provenance import provenance
+from worldcloner_ros.experiments.settings import NOVELTIES, PRETRAIN_TARGETS, PRETRAIN_WINDOW, env_id, shipped_checkpoint
 
 DEFAULT_MAX_STEPS = 3_000_000
 DEFAULT_SAVE_EVERY = 200_000

@@ -1,4 +1,4 @@
-"""Rule-learner accuracy curve (paper Figure 5 protocol) and random-policy transition streams.
+"""Rule-learner accuracy curve (paper Figure 5 protocol).
 
 Protocol: train the rule model on random-policy transitions; every ``eval_every`` training
 steps, measure the mean 1-step prediction error over ``eval_steps`` fresh random-policy
@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,9 +18,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from worldcloner_ros.envs import ENV_IDS, FeatureSchema, Outcome
-from worldcloner_ros.envs.fast import NovGridBatch
-from worldcloner_ros.world_model import NUM_ACTIONS, RuleModel
+from worldcloner_ros.envs import ENV_IDS
+from worldcloner_ros.envs.streams import TransitionStream, random_transitions
+from worldcloner_ros.experiments.provenance import git_commit
+from worldcloner_ros.world_model import RuleModel
 
 #: The envs of the accuracy study: Empty (the paper's), then the three novelty envs.
 ACCURACY_ENVS = ("NovGrid-Empty-8x8-v0", "NovGrid-DoorKeyChange-8x8-v0", "NovGrid-LavaProof-8x8-v0", "NovGrid-LavaHurts-8x8-v0")
@@ -35,60 +35,6 @@ DEFAULT_TRAIN_STEPS = 20_000
 DEFAULT_SEEDS = (0, 1, 2)
 #: Lockstep copies for the evaluation streams (speed only: each is still a random policy).
 EVAL_COPIES = 16
-
-
-@dataclass(frozen=True)
-class TransitionStream:
-    """T real transitions in time order (copies of a lockstep batch interleaved)."""
-
-    schema: FeatureSchema
-    prior_states: np.ndarray  # (T, F)
-    actions: np.ndarray  # (T,)
-    next_states: np.ndarray  # (T, F)
-    terminated: np.ndarray  # (T,)
-    goal_reached: np.ndarray  # (T,)
-    novelty: np.ndarray  # (T,) True where the step ran under post-novelty dynamics
-
-    def __len__(self) -> int:
-        return len(self.actions)
-
-    def outcome(self, i: int) -> Outcome:
-        return Outcome(bool(self.terminated[i]), bool(self.goal_reached[i]))
-
-    def outcomes(self) -> list[Outcome]:
-        return [Outcome(bool(t), bool(g)) for t, g in zip(self.terminated, self.goal_reached)]
-
-
-def random_transitions(env_id: str, steps: int, seed: int, num_envs: int = 1, novelty_step: int | None = None) -> TransitionStream:
-    """``steps`` transitions of a uniformly random policy on ``num_envs`` lockstep copies.
-
-    ``novelty_step`` injects the env's novelty after that many total real steps.
-    """
-    if env_id not in ENV_IDS:
-        raise ValueError(f"unknown env id {env_id!r}; expected one of {sorted(ENV_IDS)}")
-    if steps < 1 or num_envs < 1:
-        raise ValueError(f"steps and num_envs must be >= 1, got {steps} and {num_envs}")
-    batch = NovGridBatch(env_id, num_envs, seed=seed, novelty_step=novelty_step)
-    batch.reset()
-    rounds = -(-steps // num_envs)
-    actions = np.random.default_rng(seed).integers(0, NUM_ACTIONS, size=(rounds, num_envs))
-    prior, nxt, term, goal, novelty = [], [], [], [], []
-    for row in actions:
-        step = batch.step(row)
-        prior.append(step.prior_states)
-        nxt.append(step.next_states)
-        term.append(step.terminated)
-        goal.append(step.goal_reached)
-        novelty.append(np.full(num_envs, step.novelty_injected))
-    return TransitionStream(
-        batch.schema,
-        np.concatenate(prior)[:steps],
-        actions.reshape(-1)[:steps],
-        np.concatenate(nxt)[:steps],
-        np.concatenate(term)[:steps],
-        np.concatenate(goal)[:steps],
-        np.concatenate(novelty)[:steps],
-    )
 
 
 def prediction_errors(model: RuleModel, stream: TransitionStream, uncovered_as_no_change: bool = False) -> np.ndarray:
@@ -159,14 +105,6 @@ def accuracy_curve(env_id: str, train_steps: int, seed: int, eval_every: int = E
     return AccuracyCurve(env_id, seed, np.array(points), np.array(errors), np.array(defaults), np.array(rules), np.array(intervals))
 
 
-def git_commit() -> str:
-    """The checkout's commit (recorded with every result), or "unknown" outside git."""
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def write_csv(curves: Sequence[AccuracyCurve], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
@@ -232,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     plot_curves(curves, args.out_prefix.with_suffix(".png"))
     report = {
         "schema": "rule_accuracy_results/1",
-        "git_commit": git_commit(),
+        "git_commit": git_commit()[0],
         "seeds": args.seeds,
         "protocol": {"train_steps": args.train_steps, "eval_every": args.eval_every, "eval_steps": args.eval_steps, "policy": "uniform random", "near_perfect": NEAR_PERFECT},
         "wall_s": round(time.time() - started, 1),

@@ -1,4 +1,4 @@
-"""What every experiment shares: the novelty envs by paper name, settings, provenance.
+"""What every experiment shares: the novelty envs by paper name and the adaptation settings.
 
 The two adaptation settings reported side by side:
 
@@ -17,9 +17,6 @@ The two adaptation settings reported side by side:
 
 from __future__ import annotations
 
-import os
-import platform
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -85,23 +82,3 @@ def setting(name: str) -> AdaptationConfig:
 def shipped_checkpoint(novelty: str) -> Path:
     env_id(novelty)
     return CHECKPOINT_ROOT / novelty
-
-
-def provenance() -> dict[str, Any]:
-    """Commit, machine and software versions to record beside every result."""
-    import numpy
-    import stable_baselines3
-    import torch
-
-    root = Path(__file__).resolve().parent.parent.parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, check=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = "unknown", False
-    return {
-        "commit": commit,
-        "dirty": dirty,
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "versions": {"torch": torch.__version__, "stable_baselines3": stable_baselines3.__version__, "numpy": numpy.__version__},
-    }

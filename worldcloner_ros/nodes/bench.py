@@ -20,10 +20,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from worldcloner_ros.envs import NovGridBatch
-from worldcloner_ros.experiments.settings import provenance
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
+from worldcloner_ros.experiments.provenance import provenance
 from worldcloner_ros.nodes import names
-from worldcloner_ros.nodes.codec import NUM_ACTIONS, default_codec
+from worldcloner_ros.nodes.codec import default_codec
 from worldcloner_ros.nodes.launcher import NodeProcess, private_domain_id
 
 DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"

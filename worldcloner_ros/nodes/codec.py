@@ -16,27 +16,15 @@ from __future__ import annotations
 import binascii
 import json
 import math
-import re
 from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
-from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
-from jsonschema import Draft202012Validator, ValidationError, validators
-from minigrid.core.actions import Actions
 
-#: Version of every payload schema this codec speaks.
-WIRE_VERSION = 1
-#: MiniGrid's discrete actions are 0..NUM_ACTIONS-1.
-NUM_ACTIONS = len(Actions)
-#: The shared definitions file (not a payload).
-COMMON_SCHEMA = "common"
-_SCHEMA_SUFFIX = ".schema.json"
-_URN_PREFIX = "urn:worldcloner:msg:"
-_PACKAGE = "worldcloner_ros"
-
+from worldcloner_ros.envs.novgrid import action_range_error
+from worldcloner_ros.schemas import Schemas, SchemaViolation, WrongTag, default_schemas, stamp, tag
 
 class RejectKind(str, Enum):
     """Why a payload was rejected; each kind is one diagnostics counter."""
@@ -58,60 +46,31 @@ class WireError(ValueError):
         self.kind = kind
 
 
-def schema_dir() -> Path:
-    """Where the ``*.schema.json`` files are: the source tree, else the installed share dir."""
-    source = Path(__file__).resolve().parents[2] / "msg_schemas"
-    if source.is_dir():
-        return source
-    from ament_index_python.packages import get_package_share_directory  # only for installed copies
-
-    return Path(get_package_share_directory(_PACKAGE)) / "msg_schemas"
-
-
 class Codec:
-    """Validators for every schema in a directory, with encode/decode by payload name."""
+    """Encode and decode payloads by name against the schemas of ``msg_schemas/``."""
 
-    def __init__(self, directory: Path | None = None) -> None:
-        directory = directory or schema_dir()
-        documents = {p.name[: -len(_SCHEMA_SUFFIX)]: json.loads(p.read_text()) for p in sorted(directory.glob("*" + _SCHEMA_SUFFIX))}
-        if not documents:
-            raise FileNotFoundError(f"no *{_SCHEMA_SUFFIX} files in {directory}")
-        definitions = documents.get(COMMON_SCHEMA, {}).get("$defs", {})
-        # Shared definitions are inlined once here: resolving $ref per message doubles the cost.
-        self._validators = {
-            name: WireValidator(_inline_common_refs(doc, definitions))
-            for name, doc in documents.items() if name != COMMON_SCHEMA
-        }
+    def __init__(self, schemas: Schemas | None = None) -> None:
+        self.schemas = schemas or default_schemas()
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(sorted(self._validators))
+        return self.schemas.names
 
     def schema(self, name: str) -> dict[str, Any]:
-        return self._validator(name).schema
-
-    def _validator(self, name: str) -> Any:
-        try:
-            return self._validators[name]
-        except KeyError:
-            raise KeyError(f"no wire schema {name!r}; known: {self.names}") from None
+        return self.schemas.schema(name)
 
     def validate(self, name: str, payload: Any) -> None:
         """Raise :class:`WireError` unless ``payload`` is a valid ``name`` payload."""
-        validator = self._validator(name)
-        expected = f"{name}/{WIRE_VERSION}"
-        if not isinstance(payload, dict):
-            raise WireError(RejectKind.SCHEMA_INVALID, f"{expected}: expected a JSON object, got {type(payload).__name__}")
-        if payload.get("schema") != expected:
-            raise WireError(RejectKind.SCHEMA_VERSION, f"expected \"schema\": {expected!r}, got {payload.get('schema')!r}")
-        error = next(iter(sorted(validator.iter_errors(payload), key=lambda e: list(e.absolute_path))), None)
-        if error is not None:
-            where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path).lstrip(".") or "(top level)"
-            raise WireError(RejectKind.SCHEMA_INVALID, f"{expected} field {where}: {_short(error.message)}")
+        try:
+            self.schemas.check(name, payload)
+        except WrongTag as error:
+            raise WireError(RejectKind.SCHEMA_VERSION, str(error)) from None
+        except SchemaViolation as error:
+            raise WireError(RejectKind.SCHEMA_INVALID, str(error)) from None
 
     def encode(self, name: str, payload: Mapping[str, Any]) -> str:
         """Stamp ``"schema"``, validate and serialise (a failure here is a bug in the sender)."""
-        stamped = {"schema": f"{name}/{WIRE_VERSION}", **payload}
+        stamped = stamp(name, payload)
         self.validate(name, stamped)
         return json.dumps(stamped, separators=(",", ":"), allow_nan=False)
 
@@ -120,7 +79,7 @@ class Codec:
         try:
             payload = json.loads(text, parse_constant=_reject_constant)
         except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError) as exc:
-            raise WireError(RejectKind.MALFORMED_JSON, f"{name}/{WIRE_VERSION}: malformed JSON ({exc})") from None
+            raise WireError(RejectKind.MALFORMED_JSON, f"{tag(name)}: malformed JSON ({exc})") from None
         self.validate(name, payload)
         return payload
 
@@ -130,118 +89,10 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON number")
 
 
-# -- validation ------------------------------------------------------------------------------
-
-#: Keywords that only annotate a subschema (no effect on validity).
-_ANNOTATIONS = frozenset({"description", "title", "$comment", "examples", "default"})
-#: Exact (or stricter) stand-ins for Draft 2020-12's type checks, for the inline property checks.
-_INLINE_TYPES: dict[str, Callable[[Any], bool]] = {
-    "string": lambda x: isinstance(x, str),
-    "boolean": lambda x: isinstance(x, bool),
-    "integer": lambda x: (isinstance(x, int) and not isinstance(x, bool)) or (isinstance(x, float) and x.is_integer()),
-    "number": lambda x: isinstance(x, (int, float)) and not isinstance(x, bool),
-}
-#: Compiled inline checks per ``properties`` mapping, keyed by id (the mapping is kept alive
-#: beside its checks, so an id is never reused while cached).
-_PROPERTY_CHECKS: dict[int, tuple[Mapping[str, Any], tuple[tuple[str, Any, Callable[[Any], bool] | None], ...]]] = {}
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _inline_check(subschema: Any) -> Callable[[Any], bool] | None:
-    """A predicate that is True only for values ``subschema`` accepts, for flat subschemas
-    (type, string const, pattern, length and numeric bounds); None for anything else.
-
-    False proves nothing: the caller then validates the value with jsonschema itself.
-    """
-    if not isinstance(subschema, dict) or not set(subschema) - _ANNOTATIONS:
-        return None
-    checks: list[Callable[[Any], bool]] = []
-    for keyword, value in subschema.items():
-        if keyword in _ANNOTATIONS:
-            continue
-        if keyword == "type" and isinstance(value, str) and value in _INLINE_TYPES:
-            checks.append(_INLINE_TYPES[value])
-        elif keyword == "const" and isinstance(value, str):
-            checks.append(lambda x, c=value: isinstance(x, str) and x == c)
-        elif keyword == "pattern" and isinstance(value, str):
-            checks.append(lambda x, search=re.compile(value).search: not isinstance(x, str) or search(x) is not None)
-        elif keyword == "minLength" and type(value) is int:
-            checks.append(lambda x, n=value: not isinstance(x, str) or len(x) >= n)
-        elif keyword == "maxLength" and type(value) is int:
-            checks.append(lambda x, n=value: not isinstance(x, str) or len(x) <= n)
-        elif keyword == "minimum" and _is_number(value):
-            checks.append(lambda x, m=value: isinstance(x, bool) or (_is_number(x) and x >= m))
-        elif keyword == "maximum" and _is_number(value):
-            checks.append(lambda x, m=value: isinstance(x, bool) or (_is_number(x) and x <= m))
-        else:
-            return None
-    if len(checks) == 1:
-        return checks[0]
-
-    def check_all(x: Any, checks: tuple[Callable[[Any], bool], ...] = tuple(checks)) -> bool:
-        for check in checks:
-            if not check(x):
-                return False
-        return True
-
-    return check_all
-
-
-def _fast_properties(validator: Any, properties: Mapping[str, Any], instance: Any, schema: Mapping[str, Any]) -> Iterator[ValidationError]:
-    """jsonschema's ``properties`` keyword, with flat subschemas checked inline first.
-
-    The lockstep payloads are a dozen or more flat fields (array strings, scalars); descending
-    into each costs jsonschema a validator copy and a dozen calls, most of a 32-copy round
-    trip's validation time. A value the inline check does not pass is descended into as usual,
-    so every error (and its path) is jsonschema's own.
-    """
-    if not validator.is_type(instance, "object"):
-        return
-    cached = _PROPERTY_CHECKS.get(id(properties))
-    if cached is None or cached[0] is not properties:
-        cached = (properties, tuple((name, sub, _inline_check(sub)) for name, sub in properties.items()))
-        _PROPERTY_CHECKS[id(properties)] = cached
-    for name, subschema, check in cached[1]:
-        if name in instance:
-            value = instance[name]
-            if check is not None and check(value):
-                continue
-            yield from validator.descend(value, subschema, path=name, schema_path=name)
-
-
-#: Draft 2020-12 with the inline ``properties`` above; every other keyword is jsonschema's.
-WireValidator = validators.extend(Draft202012Validator, {"properties": _fast_properties})
-
-
-def _inline_common_refs(node: Any, definitions: Mapping[str, Any]) -> Any:
-    """``node`` with every ``{"$ref": "urn:worldcloner:msg:common#/$defs/X", ...}`` replaced by X
-    (sibling keywords such as ``description`` kept)."""
-    if isinstance(node, list):
-        return [_inline_common_refs(item, definitions) for item in node]
-    if not isinstance(node, dict):
-        return node
-    ref = node.get("$ref", "")
-    prefix = f"{_URN_PREFIX}{COMMON_SCHEMA}#/$defs/"
-    if ref.startswith(prefix):
-        name = ref[len(prefix):]
-        if name not in definitions:
-            raise KeyError(f"{ref!r}: no definition {name!r} in {COMMON_SCHEMA}{_SCHEMA_SUFFIX}")
-        merged = {**definitions[name], **{k: v for k, v in node.items() if k != "$ref"}}
-        return _inline_common_refs(merged, definitions)
-    return {key: _inline_common_refs(value, definitions) for key, value in node.items()}
-
-
 @lru_cache(maxsize=1)
 def default_codec() -> Codec:
     """The codec over the package's own ``msg_schemas/`` (built once per process)."""
     return Codec()
-
-
-def _short(text: str, limit: int = 200) -> str:
-    return text if len(text) <= limit else text[:limit] + "..."
 
 
 # -- numeric arrays ---------------------------------------------------------------------------
@@ -353,9 +204,9 @@ class ActionBatch:
 
 def check_actions(where: str, actions: np.ndarray) -> None:
     """Every action a MiniGrid action; the error names the first bad one and its copy."""
-    bad = np.flatnonzero((actions < 0) | (actions >= NUM_ACTIONS))
-    if len(bad):
-        raise WireError(RejectKind.CONTENT, f"{where}: action {int(actions[bad[0]])} out of range 0..{NUM_ACTIONS - 1} for env copy {int(bad[0])}")
+    error = action_range_error(actions)
+    if error is not None:
+        raise WireError(RejectKind.CONTENT, f"{where}: {error}")
 
 
 #: (field, dtype, shape-after-N) of the per-copy arrays of a transition batch; F = features.

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from worldcloner_ros.agent.lifecycle import META_FILE, RULES_FILE
-from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS, env_id, provenance, shipped_checkpoint
+from worldcloner_ros.experiments.provenance import provenance
+from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS, env_id, shipped_checkpoint
 from worldcloner_ros.metrics import EpisodeLog, adaptive_efficiency, asymptotic_performance, moving_average, pre_novelty_performance
 from worldcloner_ros.nodes import names, qos
 from worldcloner_ros.nodes.codec import WireError, default_codec

@@ -23,7 +23,6 @@ import queue
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -33,6 +32,7 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from worldcloner_ros.envs import BatchStep
 from worldcloner_ros.envs.features import FeatureSchema, Layout
 from worldcloner_ros.nodes import names, qos
 from worldcloner_ros.nodes.codec import ActionBatch, Codec, EnvReset, Expectation, TransitionBatch, WireError
@@ -46,31 +46,6 @@ RESET_ATTEMPT_S = 5.0
 
 class LoopStopped(RuntimeError):
     """The node is shutting down: the agent's loop should end."""
-
-
-@dataclass(frozen=True)
-class WireBatchStep:
-    """A ``BatchStep`` (docs/interfaces.md) rebuilt from a transition batch."""
-
-    prior_states: np.ndarray
-    actions: np.ndarray
-    next_states: np.ndarray
-    terminated: np.ndarray
-    goal_reached: np.ndarray
-    truncated: np.ndarray
-    rewards: np.ndarray
-    obs: np.ndarray
-    terminal_obs: np.ndarray
-    episode_returns: np.ndarray
-    episode_lengths: np.ndarray
-    episode_index: np.ndarray
-    step_index: np.ndarray
-    novelty_injected: bool
-    prior_layouts: list[Layout]
-
-    @property
-    def done(self) -> np.ndarray:
-        return self.terminated | self.truncated
 
 
 class RosBatchEnv:
@@ -137,7 +112,7 @@ class RosBatchEnv:
         self._wait_matched()
         return self._obs.copy()
 
-    def step(self, actions: np.ndarray) -> WireBatchStep:
+    def step(self, actions: np.ndarray) -> BatchStep:
         """One lockstep step of every copy in env_node."""
         self._run_posted()
         actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
@@ -174,7 +149,7 @@ class RosBatchEnv:
                 raise LoopStopped("ROS shut down") from None
         return True
 
-    def _accept(self, batch: TransitionBatch) -> WireBatchStep:
+    def _accept(self, batch: TransitionBatch) -> BatchStep:
         prior_layouts = list(self.layouts)
         terminal_obs = batch.obs.copy()
         for row, i in enumerate(batch.done_rows):
@@ -187,20 +162,20 @@ class RosBatchEnv:
         self._obs = batch.obs
         self.states = states
         self.counts["transition_batches_accepted"] += 1
-        return WireBatchStep(
+        return BatchStep(
             batch.prior_states, batch.actions.astype(np.int64), batch.next_states, batch.terminated, batch.goal_reached,
             batch.truncated, batch.rewards, batch.obs, terminal_obs, batch.episode_returns, batch.episode_lengths.astype(np.int64),
             batch.episode_index, batch.step_index, batch.novelty_injected, prior_layouts,
         )
 
-    def _resynchronise(self) -> WireBatchStep:
+    def _resynchronise(self) -> BatchStep:
         """env_node is not answering our seq: reset through the service, truncate every episode."""
         self.node.get_logger().error(f"env_node silent for {self.max_resends + 1} tries; resynchronising via {names.RESET}")
         self.counts["resynchronisations"] += 1
         prior_states, prior_layouts, last_obs = self.states.copy(), list(self.layouts), self._obs.copy()
         obs = self.reset()
         n, zeros = self.num_envs, np.zeros(self.num_envs, dtype=bool)
-        return WireBatchStep(
+        return BatchStep(
             prior_states, np.zeros(n, np.int64), prior_states, zeros, zeros, np.ones(n, bool), np.zeros(n, np.float32),
             obs, last_obs, np.zeros(n, np.float32), np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64),
             self.novelty_injected, prior_layouts,

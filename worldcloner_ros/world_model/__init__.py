@@ -5,7 +5,7 @@ Nothing here imports rclpy: the same classes serve the in-process experiments an
 
 from worldcloner_ros.world_model.interval import FeatureSpace, Interval
 from worldcloner_ros.world_model.novelty_detector import DEFAULT_N, NoveltyDetector, NoveltyEvent, NoveltyTrigger
-from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
+from worldcloner_ros.world_model.rule import UNCHANGED, Effect, PreconditionBox, Rule
 from worldcloner_ros.world_model.rule_model import (
     RULE_SET_SCHEMA,
     BatchPrediction,
@@ -18,9 +18,7 @@ from worldcloner_ros.world_model.rule_model import (
 from worldcloner_ros.world_model.serialization import validate_rule_set
 
 __all__ = [
-    "ACTION_NAMES",
     "DEFAULT_N",
-    "NUM_ACTIONS",
     "RULE_SET_SCHEMA",
     "UNCHANGED",
     "BatchPrediction",

@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from worldcloner_ros.envs import ENV_IDS
-from worldcloner_ros.experiments.rule_accuracy import random_transitions
+from worldcloner_ros.envs.streams import random_transitions
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel
 
 DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
-from worldcloner_ros.world_model.rule import ACTION_NAMES
+from worldcloner_ros.envs.novgrid import ACTION_NAMES
 from worldcloner_ros.world_model.rule_model import Prediction, RuleModel
 
 #: Paper setting of the sensitivity hyperparameter n.

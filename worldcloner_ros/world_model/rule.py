@@ -15,16 +15,13 @@ from __future__ import annotations
 from typing import Any, Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
-from minigrid.core.actions import Actions
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
+from worldcloner_ros.envs.novgrid import ACTION_NAMES
 from worldcloner_ros.world_model.interval import FeatureSpace, Interval
 
 #: Code of a categorical base feature an effect leaves as it was.
 UNCHANGED = -1
-#: MiniGrid action names, index == action code.
-ACTION_NAMES: tuple[str, ...] = tuple(a.name for a in Actions)
-NUM_ACTIONS = len(ACTION_NAMES)
 
 
 class Effect(NamedTuple):

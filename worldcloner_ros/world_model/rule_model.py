@@ -38,8 +38,9 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
+from worldcloner_ros.envs.novgrid import ACTION_NAMES, NUM_ACTIONS
 from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, high_bit, low_bit, masks_array, span
-from worldcloner_ros.world_model.rule import ACTION_NAMES, NUM_ACTIONS, UNCHANGED, Effect, PreconditionBox, Rule
+from worldcloner_ros.world_model.rule import UNCHANGED, Effect, PreconditionBox, Rule
 from worldcloner_ros.world_model.serialization import validate_rule_set, write_atomic
 
 #: Wire/persistence schema id of a serialised rule set.

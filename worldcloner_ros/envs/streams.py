@@ -1,0 +1,66 @@
+"""Streams of real transitions from a uniformly random policy: what the rule model's accuracy
+curve, its benchmark and the detection study learn from and are measured on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from worldcloner_ros.envs.fast import NovGridBatch
+from worldcloner_ros.envs.features import FeatureSchema, Outcome
+from worldcloner_ros.envs.novgrid import ENV_IDS, NUM_ACTIONS
+
+
+@dataclass(frozen=True)
+class TransitionStream:
+    """T real transitions in time order (copies of a lockstep batch interleaved)."""
+
+    schema: FeatureSchema
+    prior_states: np.ndarray  # (T, F)
+    actions: np.ndarray  # (T,)
+    next_states: np.ndarray  # (T, F)
+    terminated: np.ndarray  # (T,)
+    goal_reached: np.ndarray  # (T,)
+    novelty: np.ndarray  # (T,) True where the step ran under post-novelty dynamics
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def outcome(self, i: int) -> Outcome:
+        return Outcome(bool(self.terminated[i]), bool(self.goal_reached[i]))
+
+    def outcomes(self) -> list[Outcome]:
+        return [Outcome(bool(t), bool(g)) for t, g in zip(self.terminated, self.goal_reached)]
+
+
+def random_transitions(env_id: str, steps: int, seed: int, num_envs: int = 1, novelty_step: int | None = None) -> TransitionStream:
+    """``steps`` transitions of a uniformly random policy on ``num_envs`` lockstep copies.
+
+    ``novelty_step`` injects the env's novelty after that many total real steps.
+    """
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env id {env_id!r}; expected one of {sorted(ENV_IDS)}")
+    if steps < 1 or num_envs < 1:
+        raise ValueError(f"steps and num_envs must be >= 1, got {steps} and {num_envs}")
+    batch = NovGridBatch(env_id, num_envs, seed=seed, novelty_step=novelty_step)
+    batch.reset()
+    rounds = -(-steps // num_envs)
+    actions = np.random.default_rng(seed).integers(0, NUM_ACTIONS, size=(rounds, num_envs))
+    prior, nxt, term, goal, novelty = [], [], [], [], []
+    for row in actions:
+        step = batch.step(row)
+        prior.append(step.prior_states)
+        nxt.append(step.next_states)
+        term.append(step.terminated)
+        goal.append(step.goal_reached)
+        novelty.append(np.full(num_envs, step.novelty_injected))
+    return TransitionStream(
+        batch.schema,
+        np.concatenate(prior)[:steps],
+        actions.reshape(-1)[:steps],
+        np.concatenate(nxt)[:steps],
+        np.concatenate(term)[:steps],
+        np.concatenate(goal)[:steps],
+        np.concatenate(novelty)[:steps],
+    )

@@ -1,0 +1,211 @@
+"""The JSON Schemas of ``msg_schemas/`` (the wire contract and the rule-set file format): where
+they are, one validator per schema, and the ``"schema": "<name>/<version>"`` tag.
+
+Everything that checks or writes a tagged document goes through here: the wire codec for every
+payload, the rule model for its rule-set files. Validators are jsonschema's Draft 2020-12 with
+one speed-up (flat ``properties`` checked inline, below), so every error is jsonschema's own.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+from jsonschema import Draft202012Validator, ValidationError, validators
+
+#: Version of every schema in ``msg_schemas/``.
+WIRE_VERSION = 1
+#: The shared definitions file (not a document of its own).
+COMMON_SCHEMA = "common"
+_SCHEMA_SUFFIX = ".schema.json"
+_URN_PREFIX = "urn:worldcloner:msg:"
+_PACKAGE = "worldcloner_ros"
+#: Longest error text kept from jsonschema (it quotes the offending value).
+_MESSAGE_LIMIT = 200
+
+
+class SchemaViolation(ValueError):
+    """A document that does not validate against its schema."""
+
+
+class WrongTag(SchemaViolation):
+    """A document whose ``"schema"`` tag is not the expected name and version."""
+
+
+def schema_dir() -> Path:
+    """Where the ``*.schema.json`` files are: the source tree, else an installed share folder."""
+    candidates = [Path(__file__).resolve().parents[1] / "msg_schemas", Path(sys.prefix) / "share" / _PACKAGE / "msg_schemas"]
+    for folder in candidates:
+        if folder.is_dir():
+            return folder
+    from ament_index_python.packages import get_package_share_directory  # a colcon install elsewhere
+
+    return Path(get_package_share_directory(_PACKAGE)) / "msg_schemas"
+
+
+def tag(name: str) -> str:
+    """The ``"schema"`` value of a ``name`` document."""
+    return f"{name}/{WIRE_VERSION}"
+
+
+def stamp(name: str, body: Mapping[str, Any]) -> dict[str, Any]:
+    """``body`` as a ``name`` document: the tag first (the one place tags are written)."""
+    return {"schema": tag(name), **body}
+
+
+class Schemas:
+    """One validator per schema file of a directory, with the shared definitions inlined."""
+
+    def __init__(self, directory: Path | None = None) -> None:
+        directory = directory or schema_dir()
+        documents = {p.name[: -len(_SCHEMA_SUFFIX)]: json.loads(p.read_text()) for p in sorted(directory.glob("*" + _SCHEMA_SUFFIX))}
+        if not documents:
+            raise FileNotFoundError(f"no *{_SCHEMA_SUFFIX} files in {directory}")
+        definitions = documents.get(COMMON_SCHEMA, {}).get("$defs", {})
+        # Shared definitions are inlined once here: resolving $ref per message doubles the cost.
+        self._validators = {
+            name: WireValidator(_inline_common_refs(doc, definitions))
+            for name, doc in documents.items() if name != COMMON_SCHEMA
+        }
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(sorted(self._validators))
+
+    def schema(self, name: str) -> dict[str, Any]:
+        return self.validator(name).schema
+
+    def validator(self, name: str) -> Any:
+        try:
+            return self._validators[name]
+        except KeyError:
+            raise KeyError(f"no schema {name!r} in msg_schemas; known: {self.names}") from None
+
+    def check(self, name: str, document: Any) -> None:
+        """Raise :class:`WrongTag` or :class:`SchemaViolation` (naming the field) unless
+        ``document`` is a valid ``name`` document."""
+        validator = self.validator(name)
+        expected = tag(name)
+        if not isinstance(document, dict):
+            raise SchemaViolation(f"{expected}: expected a JSON object, got {type(document).__name__}")
+        if document.get("schema") != expected:
+            raise WrongTag(f"expected \"schema\": {expected!r}, got {document.get('schema')!r}")
+        error = next(iter(sorted(validator.iter_errors(document), key=lambda e: list(e.absolute_path))), None)
+        if error is not None:
+            where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path).lstrip(".") or "(top level)"
+            message = error.message if len(error.message) <= _MESSAGE_LIMIT else error.message[:_MESSAGE_LIMIT] + "..."
+            raise SchemaViolation(f"{expected} field {where}: {message}")
+
+
+@lru_cache(maxsize=1)
+def default_schemas() -> Schemas:
+    """The package's own ``msg_schemas/`` (read once per process)."""
+    return Schemas()
+
+
+# -- validation ------------------------------------------------------------------------------
+
+#: Keywords that only annotate a subschema (no effect on validity).
+_ANNOTATIONS = frozenset({"description", "title", "$comment", "examples", "default"})
+#: Exact (or stricter) stand-ins for Draft 2020-12's type checks, for the inline property checks.
+_INLINE_TYPES: dict[str, Callable[[Any], bool]] = {
+    "string": lambda x: isinstance(x, str),
+    "boolean": lambda x: isinstance(x, bool),
+    "integer": lambda x: (isinstance(x, int) and not isinstance(x, bool)) or (isinstance(x, float) and x.is_integer()),
+    "number": lambda x: isinstance(x, (int, float)) and not isinstance(x, bool),
+}
+#: Compiled inline checks per ``properties`` mapping, keyed by id (the mapping is kept alive
+#: beside its checks, so an id is never reused while cached).
+_PROPERTY_CHECKS: dict[int, tuple[Mapping[str, Any], tuple[tuple[str, Any, Callable[[Any], bool] | None], ...]]] = {}
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _inline_check(subschema: Any) -> Callable[[Any], bool] | None:
+    """A predicate that is True only for values ``subschema`` accepts, for flat subschemas
+    (type, string const, pattern, length and numeric bounds); None for anything else.
+
+    False proves nothing: the caller then validates the value with jsonschema itself.
+    """
+    if not isinstance(subschema, dict) or not set(subschema) - _ANNOTATIONS:
+        return None
+    checks: list[Callable[[Any], bool]] = []
+    for keyword, value in subschema.items():
+        if keyword in _ANNOTATIONS:
+            continue
+        if keyword == "type" and isinstance(value, str) and value in _INLINE_TYPES:
+            checks.append(_INLINE_TYPES[value])
+        elif keyword == "const" and isinstance(value, str):
+            checks.append(lambda x, c=value: isinstance(x, str) and x == c)
+        elif keyword == "pattern" and isinstance(value, str):
+            checks.append(lambda x, search=re.compile(value).search: not isinstance(x, str) or search(x) is not None)
+        elif keyword == "minLength" and type(value) is int:
+            checks.append(lambda x, n=value: not isinstance(x, str) or len(x) >= n)
+        elif keyword == "maxLength" and type(value) is int:
+            checks.append(lambda x, n=value: not isinstance(x, str) or len(x) <= n)
+        elif keyword == "minimum" and _is_number(value):
+            checks.append(lambda x, m=value: isinstance(x, bool) or (_is_number(x) and x >= m))
+        elif keyword == "maximum" and _is_number(value):
+            checks.append(lambda x, m=value: isinstance(x, bool) or (_is_number(x) and x <= m))
+        else:
+            return None
+    if len(checks) == 1:
+        return checks[0]
+
+    def check_all(x: Any, checks: tuple[Callable[[Any], bool], ...] = tuple(checks)) -> bool:
+        for check in checks:
+            if not check(x):
+                return False
+        return True
+
+    return check_all
+
+
+def _fast_properties(validator: Any, properties: Mapping[str, Any], instance: Any, schema: Mapping[str, Any]) -> Iterator[ValidationError]:
+    """jsonschema's ``properties`` keyword, with flat subschemas checked inline first.
+
+    The lockstep payloads are a dozen or more flat fields (array strings, scalars); descending
+    into each costs jsonschema a validator copy and a dozen calls, most of a 32-copy round
+    trip's validation time. A value the inline check does not pass is descended into as usual,
+    so every error (and its path) is jsonschema's own.
+    """
+    if not validator.is_type(instance, "object"):
+        return
+    cached = _PROPERTY_CHECKS.get(id(properties))
+    if cached is None or cached[0] is not properties:
+        cached = (properties, tuple((name, sub, _inline_check(sub)) for name, sub in properties.items()))
+        _PROPERTY_CHECKS[id(properties)] = cached
+    for name, subschema, check in cached[1]:
+        if name in instance:
+            value = instance[name]
+            if check is not None and check(value):
+                continue
+            yield from validator.descend(value, subschema, path=name, schema_path=name)
+
+
+#: Draft 2020-12 with the inline ``properties`` above; every other keyword is jsonschema's.
+WireValidator = validators.extend(Draft202012Validator, {"properties": _fast_properties})
+
+
+def _inline_common_refs(node: Any, definitions: Mapping[str, Any]) -> Any:
+    """``node`` with every ``{"$ref": "urn:worldcloner:msg:common#/$defs/X", ...}`` replaced by X
+    (sibling keywords such as ``description`` kept)."""
+    if isinstance(node, list):
+        return [_inline_common_refs(item, definitions) for item in node]
+    if not isinstance(node, dict):
+        return node
+    ref = node.get("$ref", "")
+    prefix = f"{_URN_PREFIX}{COMMON_SCHEMA}#/$defs/"
+    if ref.startswith(prefix):
+        name = ref[len(prefix):]
+        if name not in definitions:
+            raise KeyError(f"{ref!r}: no definition {name!r} in {COMMON_SCHEMA}{_SCHEMA_SUFFIX}")
+        merged = {**definitions[name], **{k: v for k, v in node.items() if k != "$ref"}}
+        return _inline_common_refs(merged, definitions)
+    return {key: _inline_common_refs(value, definitions) for key, value in node.items()}
