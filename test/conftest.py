@@ -17,7 +17,7 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # before any rclpy.init, always
 
-from worldcloner_ros.nodes.launcher import NodeProcess, executable_path, private_domain_id  # noqa: E402
+from worldcloner_ros.wire.launcher import NodeProcess, executable_path, private_domain_id  # noqa: E402
 
 #: Seconds to wait for a node to come up, a reply or a message (generous: CI machines are slow).
 WAIT_S = 60.0
@@ -139,10 +139,9 @@ class LockstepDriver:
     def __init__(self, client: RosClient, env_id: str, procs: tuple[NodeProcess, ...]) -> None:
         from std_msgs.msg import String
 
-        from worldcloner_ros.nodes import names, qos
-        from worldcloner_ros.nodes.codec import default_codec
-
-        self.client, self.env_id, self.procs, self.codec = client, env_id, procs, default_codec()
+        from worldcloner_ros.nodes import qos
+        from worldcloner_ros.wire import names
+        self.client, self.env_id, self.procs = client, env_id, procs
         self.actions = client.publisher(String, names.ACTIONS, qos.ACTIONS)
         self.transitions = client.collect(String, names.TRANSITIONS, qos.TRANSITIONS)
         self.seq = 0
@@ -151,10 +150,10 @@ class LockstepDriver:
     def reset(self) -> Any:
         from std_srvs.srv import Trigger
 
-        from worldcloner_ros.nodes import names
-        from worldcloner_ros.nodes.codec import EnvReset, Expectation
+        from worldcloner_ros.wire import names
+        from worldcloner_ros.wire.messages import EnvReset
 
-        reply = EnvReset.from_wire(self.codec, self.client.call(Trigger, names.RESET, Trigger.Request(), self.procs).message, Expectation(self.env_id))
+        reply = EnvReset.from_wire(self.client.call(Trigger, names.RESET, Trigger.Request(), self.procs).message)
         self.seq, self.num_envs = reply.seq - 1, reply.num_envs
         self.client.wait_for(lambda: self.actions.get_subscription_count() > 0 and self.transitions.subscription.get_publisher_count() > 0,
                              "action / transition topics matched with env_node", procs=self.procs)
@@ -167,32 +166,33 @@ class LockstepDriver:
 
     def step(self, actions: Any) -> Any:
         """Publish the next action batch and return the transition batch that answers it."""
-        from worldcloner_ros.nodes.codec import ActionBatch, Expectation, TransitionBatch
+        from worldcloner_ros.wire.messages import ActionBatch, Expectation
 
         self.seq += 1
-        self.publish_text(ActionBatch(self.seq, self.env_id, actions).to_wire(self.codec))
+        self.publish_text(ActionBatch(self.seq, self.env_id, actions).to_wire())
         return self.wait_transition(self.seq, Expectation(self.env_id, self.num_envs))
 
     def repeat_until(self, joined: Callable[[], bool], tries: int = 200) -> None:
         """Re-request the last step (env_node republishes it, stepping nothing) until
         ``joined()``: a subscriber that discovery matched late still receives that batch, and
         from then on every one, so its counts are exact."""
-        from worldcloner_ros.nodes.codec import ActionBatch, Expectation
+        from worldcloner_ros.wire.messages import ActionBatch, Expectation
 
         for _ in range(tries):
             if joined():
                 return
-            self.publish_text(ActionBatch(self.seq, self.env_id, [0] * self.num_envs).to_wire(self.codec))
+            self.publish_text(ActionBatch(self.seq, self.env_id, [0] * self.num_envs).to_wire())
             self.wait_transition(self.seq, Expectation(self.env_id, self.num_envs))
         pytest.fail(f"no subscriber joined after {tries} republished transition batches")
 
     def wait_transition(self, seq: int, expect: Any) -> Any:
-        from worldcloner_ros.nodes.codec import TransitionBatch, WireError
+        from worldcloner_ros.wire.codec import WireError
+        from worldcloner_ros.wire.messages import TransitionBatch
 
         def answered() -> Any:
             while self.transitions:
                 try:
-                    batch = TransitionBatch.from_wire(self.codec, self.transitions.pop(0).data, expect)
+                    batch = TransitionBatch.from_wire(self.transitions.pop(0).data, expect)
                 except WireError:  # another test's hostile traffic on the same topic
                     continue
                 if batch.seq == seq:

@@ -11,20 +11,26 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
-from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
-from worldcloner_ros.nodes.codec import (
+from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch, Outcome
+from worldcloner_ros.envs.streams import random_transitions
+from worldcloner_ros.wire.codec import MAX_PAYLOAD_BYTES, Codec, RejectKind, WireError, decode_array, default_codec, encode_array
+from worldcloner_ros.wire.env_server import LockstepEnvServer
+from worldcloner_ros.wire.messages import (
+    MESSAGES,
     ActionBatch,
-    Codec,
+    CheckpointSaved,
     EnvReset,
+    EpisodeSummary,
     Expectation,
-    RejectKind,
+    Message,
+    NoveltyEventMessage,
+    NoveltyInjection,
+    PolicyStatus,
+    RuleModelStatus,
+    RuleSnapshot,
     TransitionBatch,
-    WireError,
-    decode_array,
-    default_codec,
-    encode_array,
 )
-from worldcloner_ros.nodes.env_server import LockstepEnvServer
+from worldcloner_ros.world_model import NoveltyEvent, NoveltyTrigger, RuleModel
 from worldcloner_ros.schemas import _inline_check, schema_dir
 
 ENV_ID = "NovGrid-LavaProof-8x8-v0"  # lava is deadly pre-novelty: random walks end episodes often
@@ -42,7 +48,7 @@ def codec() -> Codec:
 def traffic(codec: Codec) -> tuple[LockstepEnvServer, list[str], list[object]]:
     """A server over a real NovGridBatch, its reset reply and STEPS transition batches (wire
     texts), beside the BatchSteps of an identical in-process env fed the same actions."""
-    server = LockstepEnvServer(NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED), ENV_ID, codec)
+    server = LockstepEnvServer(NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED), ENV_ID)
     twin = NovGridBatch(ENV_ID, NUM_ENVS, seed=SEED)
     texts = [server.reset()]
     twin.reset()
@@ -50,7 +56,7 @@ def traffic(codec: Codec) -> tuple[LockstepEnvServer, list[str], list[object]]:
     steps = []
     for seq in range(1, STEPS + 1):
         actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
-        texts.append(server.handle_actions(ActionBatch(seq, ENV_ID, actions).to_wire(codec)).text)
+        texts.append(server.handle_actions(ActionBatch(seq, ENV_ID, actions).to_wire()).text)
         steps.append(twin.step(actions))
     return server, texts, steps
 
@@ -62,18 +68,22 @@ def test_every_schema_file_is_valid_draft_2020_12() -> None:
 
 def test_transition_batches_round_trip_equal_to_in_process_steps(codec: Codec, traffic) -> None:
     server, texts, steps = traffic
-    expect = Expectation(ENV_ID, NUM_ENVS, len(server.env.schema), server.env.schema.lows, server.env.schema.highs)
-    reset = EnvReset.from_wire(codec, texts[0], expect)
+    expect = Expectation(ENV_ID, NUM_ENVS, server.env.schema)
+    reset = EnvReset.from_wire(texts[0], expect)
     assert reset.seq == 1 and reset.num_envs == NUM_ENVS and reset.layouts.shape == (NUM_ENVS, 8, 8, 3)
     ended = 0
     for seq, (text, step) in enumerate(zip(texts[1:], steps), start=1):
-        batch = TransitionBatch.from_wire(codec, text, expect)
+        batch = TransitionBatch.from_wire(text, expect)
         assert batch.seq == seq and batch.session == server.session
-        for name in ("prior_states", "actions", "next_states", "rewards", "terminated", "goal_reached", "truncated", "obs", "step_index"):
-            np.testing.assert_array_equal(getattr(batch, name), getattr(step, name), err_msg=name)
-        done = step.terminated | step.truncated
-        np.testing.assert_array_equal(batch.terminal_obs, step.terminal_obs[done])
-        np.testing.assert_array_equal(batch.episode_returns[done], step.episode_returns[done])
+        for name in ("prior_states", "actions", "next_states", "rewards", "terminated", "goal_reached", "truncated", "obs",
+                     "terminal_obs", "episode_index", "step_index"):
+            got, want = getattr(batch.step, name), getattr(step, name)
+            np.testing.assert_array_equal(got, want, err_msg=name)
+            assert got.dtype == want.dtype, name
+        done = step.done
+        np.testing.assert_array_equal(batch.step.episode_returns[done], step.episode_returns[done])
+        np.testing.assert_array_equal(batch.step.episode_lengths[done], step.episode_lengths[done])
+        assert batch.step.novelty_injected == step.novelty_injected and batch.step.prior_layouts == []
         ended += int(done.sum())
     assert ended > 0, "the traffic must include finished episodes (terminal_obs / new_layouts rows)"
 
@@ -81,11 +91,11 @@ def test_transition_batches_round_trip_equal_to_in_process_steps(codec: Codec, t
 def test_repeated_seq_republishes_without_stepping_and_other_seqs_are_rejected(codec: Codec, traffic) -> None:
     server, texts, _ = traffic
     steps_before = server.env.total_steps
-    again = server.handle_actions(ActionBatch(server.seq, ENV_ID, np.zeros(NUM_ENVS, int)).to_wire(codec))
+    again = server.handle_actions(ActionBatch(server.seq, ENV_ID, np.zeros(NUM_ENVS, int)).to_wire())
     assert again.repeated and again.text == texts[-1] and server.env.total_steps == steps_before
     for seq in (server.seq - 1, server.seq + 2, 0):
         with pytest.raises(WireError, match=f"seq {seq}, expected {server.seq + 1}") as info:
-            server.handle_actions(ActionBatch(seq, ENV_ID, np.zeros(NUM_ENVS, int)).to_wire(codec))
+            server.handle_actions(ActionBatch(seq, ENV_ID, np.zeros(NUM_ENVS, int)).to_wire())
         assert info.value.kind is RejectKind.SEQUENCE
     assert server.env.total_steps == steps_before
 
@@ -114,15 +124,15 @@ def _action_text(actions: list[int] | str | None = None, **fields: object) -> st
 ])
 def test_bad_action_batches_name_what_was_wrong(codec: Codec, text: str, kind: RejectKind, message: str) -> None:
     with pytest.raises(WireError, match=message) as info:
-        ActionBatch.from_wire(codec, text, Expectation(ENV_ID, NUM_ENVS))
+        ActionBatch.from_wire(text, Expectation(ENV_ID, NUM_ENVS))
     assert info.value.kind is kind
 
 
 def test_encode_refuses_to_send_an_invalid_payload(codec: Codec) -> None:
     with pytest.raises(WireError, match="action 7 out of range"):
-        ActionBatch(1, ENV_ID, np.array([NUM_ACTIONS])).to_wire(codec)
+        ActionBatch(1, ENV_ID, np.array([NUM_ACTIONS])).to_wire()
     with pytest.raises(WireError, match="field env_id"):
-        ActionBatch(1, "", np.array([0])).to_wire(codec)
+        ActionBatch(1, "", np.array([0])).to_wire()
 
 
 def test_array_encoding_round_trips_and_checks_dtype_shape_and_length() -> None:
@@ -160,10 +170,10 @@ def _mutations(text: str, schema_lows: np.ndarray) -> list[tuple[str, str]]:
 def test_hostile_transition_batches_are_rejected_with_content_errors(codec: Codec, traffic) -> None:
     server, texts, _ = traffic
     schema = server.env.schema
-    expect = Expectation(ENV_ID, NUM_ENVS, len(schema), schema.lows, schema.highs)
+    expect = Expectation(ENV_ID, NUM_ENVS, schema)
     for text, message in _mutations(texts[1], schema.lows):
         with pytest.raises(WireError, match=message) as info:
-            TransitionBatch.from_wire(codec, text, expect)
+            TransitionBatch.from_wire(text, expect)
         assert info.value.kind is RejectKind.CONTENT
 
 
@@ -187,11 +197,11 @@ def _near_valid(draw_payload: dict) -> st.SearchStrategy[str]:
 def test_decoding_anything_raises_only_wire_errors(codec: Codec, traffic, data: st.DataObject) -> None:
     server, texts, _ = traffic
     schema = server.env.schema
-    expect = Expectation(ENV_ID, NUM_ENVS, len(schema), schema.lows, schema.highs)
+    expect = Expectation(ENV_ID, NUM_ENVS, schema)
     decoders = (
-        lambda t: TransitionBatch.from_wire(codec, t, expect),
-        lambda t: ActionBatch.from_wire(codec, t, expect),
-        lambda t: EnvReset.from_wire(codec, t, expect),
+        lambda t: TransitionBatch.from_wire(t, expect),
+        lambda t: ActionBatch.from_wire(t, expect),
+        lambda t: EnvReset.from_wire(t, expect),
     )
     valid = (texts[1], _action_text(), texts[0])
     which = data.draw(st.integers(0, len(decoders) - 1))
@@ -246,3 +256,49 @@ def test_inline_checks_compile_for_every_subschema_of_every_payload(codec: Codec
         return 1 + sum(walk(value) for value in node.values())
 
     assert sum(walk(codec.schema(name)) for name in codec.names) > 100
+
+
+def _one_of_each(traffic) -> list[Message]:
+    """An instance of every payload class, from real traffic where there is some."""
+    server, texts, _ = traffic
+    schema = server.env.schema
+    batch = TransitionBatch.from_wire(texts[1], Expectation(ENV_ID, NUM_ENVS, schema))
+    ended = next(b for b in map(TransitionBatch.from_wire, texts[1:]) if b.done_rows.size)
+    model = RuleModel(schema)
+    stream = random_transitions(ENV_ID, 500, SEED)
+    model.update_batch(stream.prior_states, stream.actions, stream.next_states, stream.terminated, stream.goal_reached)
+    state, observed = stream.prior_states[7], stream.next_states[7]
+    event = NoveltyEvent(NoveltyTrigger.RULE_VIOLATION, 3, state, int(stream.actions[7]), state, observed, Outcome(False, False),
+                         Outcome(True, False), ("agent_x", "terminated"), 41)
+    return [
+        ActionBatch(3, ENV_ID, np.arange(NUM_ENVS) % NUM_ACTIONS), batch, EnvReset.from_wire(texts[0]),
+        EpisodeSummary.of(ended, int(ended.done_rows[0])), NoveltyInjection(ENV_ID, True, False, 120, 4, 20),
+        NoveltyEventMessage(0, ENV_ID, 2, 21, 126, model.version, event), RuleSnapshot("a1b2", model),
+        RuleModelStatus("a1b2", False, model.version, len(model), 3000, 1),
+        PolicyStatus("adapt", ENV_ID, 640, 256, 896, 7, 0.5, model.version, "a1b2", True), CheckpointSaved("out/ckpt", 640, "adapt"),
+    ]
+
+
+def test_every_payload_schema_has_one_typed_class_whose_wire_text_round_trips(codec: Codec, traffic) -> None:
+    messages = _one_of_each(traffic)
+    assert {m.NAME for m in messages} == set(MESSAGES) == set(codec.names) - {"rule_set"}  # rule_set: RuleModel's file format
+    for message in messages:
+        text = message.to_wire()
+        again = type(message).from_wire(text)
+        assert again.to_wire() == text, message.NAME
+    event = next(m for m in messages if isinstance(m, NoveltyEventMessage))
+    back = NoveltyEventMessage.from_wire(event.to_wire()).event
+    np.testing.assert_array_equal(back.predicted, event.event.predicted)
+    assert back.differing_features == event.event.differing_features and back.trigger is event.event.trigger
+
+
+@pytest.mark.parametrize(("text", "kind"), [
+    ("[" * 20 + "]" * 20, RejectKind.TOO_DEEP),  # parses, but deeper than any payload
+    ("[" * 100_000 + "]" * 100_000, RejectKind.TOO_DEEP),  # too deep for the parser itself
+    (json.dumps({"schema": "action_batch/1", "pad": "x" * MAX_PAYLOAD_BYTES}), RejectKind.TOO_LARGE),
+    (json.dumps({"schema": "action_batch/1", "pad": "\u20ac" * (MAX_PAYLOAD_BYTES // 3 + 1)}), RejectKind.TOO_LARGE),  # bytes, not characters
+])
+def test_nesting_and_size_are_bounded_before_validation(codec: Codec, text: str, kind: RejectKind) -> None:
+    with pytest.raises(WireError) as info:
+        codec.decode("action_batch", text)
+    assert info.value.kind is kind and "action_batch/1" in str(info.value)

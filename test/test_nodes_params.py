@@ -10,8 +10,9 @@ import pytest
 import yaml
 from std_srvs.srv import Trigger
 
-from worldcloner_ros.nodes import env_node, names, policy_node, rule_model_node
-from worldcloner_ros.nodes.codec import EnvReset, Expectation, default_codec
+from worldcloner_ros.nodes import env_node, policy_node, rule_model_node
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.messages import EnvReset, NoveltyInjection
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "worldcloner.yaml"
 NODES = {f"{names.NAMESPACE}/{names.ENV_NODE}": env_node.PARAMS,
@@ -44,7 +45,7 @@ def test_env_node_loads_a_parameter_file(node_factory, ros_client, tmp_path) -> 
     params_file.write_text(yaml.safe_dump(config))
     env = node_factory("env_node", params_file=params_file)
     reply = ros_client.call(Trigger, names.RESET, Trigger.Request(), (env,))
-    reset = EnvReset.from_wire(default_codec(), reply.message, Expectation("NovGrid-Empty-8x8-v0"))
+    reset = EnvReset.from_wire(reply.message)
     assert reset.num_envs == 3
     assert env.stop(sig=signal.SIGTERM) == 0, env.log()  # SIGTERM is a clean shutdown too
 
@@ -53,7 +54,7 @@ def test_env_node_loads_a_parameter_file(node_factory, ros_client, tmp_path) -> 
 def test_env_node_namespace_and_names_are_remappable(node_factory, ros_client) -> None:
     env = node_factory("env_node", remaps={"__ns": "/robot1", names.INJECT_NOVELTY: "inject"}, num_envs=2, render_rate_hz=0.0)
     reply = ros_client.call(Trigger, "/robot1/env/reset", Trigger.Request(), (env,))
-    assert EnvReset.from_wire(default_codec(), reply.message, Expectation("NovGrid-LavaHurts-8x8-v0")).num_envs == 2
+    assert EnvReset.from_wire(reply.message).num_envs == 2
     injected = ros_client.call(Trigger, "/robot1/inject", Trigger.Request(), (env,))
-    assert default_codec().decode("novelty_injection", injected.message)["novelty_injected"]
+    assert NoveltyInjection.from_wire(injected.message).novelty_injected
     assert env.stop() == 0

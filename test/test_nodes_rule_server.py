@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
-from worldcloner_ros.nodes.codec import ActionBatch, RejectKind, WireError, default_codec
-from worldcloner_ros.nodes.env_server import LockstepEnvServer
-from worldcloner_ros.nodes.rule_server import MODE_SUFFIX, RuleModelServer
+from worldcloner_ros.wire.codec import RejectKind, WireError
+from worldcloner_ros.wire.env_server import LockstepEnvServer
+from worldcloner_ros.wire.messages import ActionBatch, NoveltyEventMessage, RuleModelStatus, RuleSnapshot
+from worldcloner_ros.wire.rule_server import MODE_SUFFIX, RuleModelServer
 
 ENV_ID = "NovGrid-LavaHurts-8x8-v0"
 NUM_ENVS = 8
@@ -21,13 +22,13 @@ LEARN_BATCHES = 800
 
 def _stream(seed: int = SEED):
     """A LockstepEnvServer over a real env and a function giving its next transition text."""
-    env_server = LockstepEnvServer(NovGridBatch(ENV_ID, NUM_ENVS, seed=seed), ENV_ID, default_codec())
+    env_server = LockstepEnvServer(NovGridBatch(ENV_ID, NUM_ENVS, seed=seed), ENV_ID)
     env_server.reset()
     rng = np.random.default_rng(seed)
 
     def next_text() -> str:
         actions = rng.integers(0, NUM_ACTIONS, NUM_ENVS)
-        return env_server.handle_actions(ActionBatch(env_server.seq + 1, ENV_ID, actions).to_wire(default_codec())).text
+        return env_server.handle_actions(ActionBatch(env_server.seq + 1, ENV_ID, actions).to_wire()).text
 
     return env_server, next_text
 
@@ -36,7 +37,7 @@ def _server(tmp_path, **overrides) -> RuleModelServer:
     env = NovGridBatch(ENV_ID, 1)
     options = dict(state_file=tmp_path / "rules.json", rules_file=None, learning=True, detector_n=2, freeze_after=0, relearn_on_novelty=True)
     options.update(overrides)
-    return RuleModelServer(env.schema, ENV_ID, default_codec(), **options)
+    return RuleModelServer(env.schema, ENV_ID, **options)
 
 
 def test_duplicates_are_skipped_gaps_counted_and_a_new_session_starts_fresh(tmp_path) -> None:
@@ -76,10 +77,10 @@ def test_freeze_detect_relearn_and_restore_after_restart(tmp_path) -> None:
     events: list[str] = []
     while not events:
         events = server.handle_transitions(next_text())
-    event = default_codec().decode("novelty_event", events[0])
-    assert event["event_index"] == 0 and "schema" not in event["event"]
+    event = NoveltyEventMessage.from_wire(events[0])
+    assert event.event_index == 0 and "schema" not in json.loads(events[0])["event"]
     assert server.model.learning, "relearn_on_novelty: the adapt phase learns again"
-    assert event["rules_version"] == frozen_version, "detected against the frozen rules"
+    assert event.rules_version == frozen_version, "detected against the frozen rules"
     assert server.version > frozen_version and server.counts["update_collision_resolution"] >= 1, "the violation itself is learned"
     for _ in range(20):
         server.handle_transitions(next_text())
@@ -105,7 +106,7 @@ def test_a_shipped_rules_file_deploys_frozen(tmp_path) -> None:
     learner.model.save(tmp_path / "shipped.json")
     deployed = _server(tmp_path / "b", rules_file=tmp_path / "shipped.json")
     assert not deployed.model.learning and len(deployed.model) == len(learner.model)
-    status = default_codec().decode("rule_model_status", deployed.status())
-    assert status == {"schema": "rule_model_status/1", "learning": False, "rules_version": deployed.version,
-                      "num_rules": len(learner.model), "transitions_seen": 0, "novelty_events": 0}
-    assert default_codec().decode("rule_set", deployed.rule_set())["rules"] == learner.model.to_json()["rules"]
+    status = RuleModelStatus.from_wire(deployed.status())
+    assert status == RuleModelStatus(deployed.session, False, deployed.version, len(learner.model), 0, 0)
+    snapshot = RuleSnapshot.from_wire(deployed.rule_set())
+    assert snapshot.session == deployed.session and snapshot.model.to_json()["rules"] == learner.model.to_json()["rules"]

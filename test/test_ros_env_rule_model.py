@@ -14,8 +14,9 @@ from std_srvs.srv import SetBool, Trigger
 
 from conftest import LockstepDriver, latest_counters
 from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import default_codec
+from worldcloner_ros.nodes import qos
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import default_codec
 from worldcloner_ros.world_model import RuleModel
 
 pytestmark = pytest.mark.ros
@@ -84,16 +85,16 @@ def _status(client, system, learning: bool) -> dict:
 
 
 def _dump(client, system) -> dict:
+    """The rule set document of the rule model's dump_rules reply (a rule_snapshot)."""
     reply = client.call(Trigger, names.DUMP_RULES, Trigger.Request(), (system["rules"],), attempts=CALL_ATTEMPTS)
     assert reply.success
-    return default_codec().decode("rule_set", reply.message)
+    return default_codec().decode("rule_snapshot", reply.message)["rule_set"]
 
 
 def test_lockstep_over_ros_equals_the_in_process_env(system, ros_client) -> None:
     for batch, step in _drive(system, 20):
-        np.testing.assert_array_equal(batch.next_states, step.next_states)
-        np.testing.assert_array_equal(batch.obs, step.obs)
-        np.testing.assert_array_equal(batch.rewards, step.rewards)
+        for name in ("next_states", "obs", "terminal_obs", "rewards", "terminated", "truncated", "step_index"):
+            np.testing.assert_array_equal(getattr(batch.step, name), getattr(step, name), err_msg=name)
 
 
 def _wait_rule_model_batches(system, client, batches: int) -> None:
@@ -122,7 +123,7 @@ def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros
         # paced every PACE batches like the rest: a rule model starved of CPU must not fall
         # more than the topic's depth behind, or DDS drops batches and the exact counts below fail
         batch, _ = _drive(system, 1, pace=batches % PACE == 0)[0]
-        assert batch.novelty_injected
+        assert batch.step.novelty_injected
         if system["novelty"]:
             break
     ros_client.wait_for(lambda: system["novelty"], "a novelty event", procs=(system["rules"],))

@@ -18,8 +18,9 @@ from std_srvs.srv import SetBool
 
 from conftest import LockstepDriver, latest_counters
 from worldcloner_ros.envs import NUM_ACTIONS
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import decode_array, default_codec, encode_array
+from worldcloner_ros.nodes import qos
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import decode_array, encode_array
 
 pytestmark = pytest.mark.ros
 
@@ -56,7 +57,7 @@ def system(node_factory, ros_client, tmp_path_factory):
     diagnostics = ros_client.collect(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
     driver.reset()
     system = {"env": env, "rules": rules, "driver": driver, "diagnostics": diagnostics, "rng": np.random.default_rng(SEED)}
-    system["template"] = json.loads(_valid_step(system).to_wire(default_codec()))
+    system["template"] = json.loads(_valid_step(system).to_wire())
     joined = lambda: json.loads(ros_client.call(SetBool, names.SET_LEARNING, SetBool.Request(data=True), (rules,)).message)["transitions_seen"] > 0
     driver.repeat_until(joined)  # from here on the rule model gets every batch: accepted == valid steps
     system["valid"] = 1

@@ -21,9 +21,10 @@ from conftest import latest_counters
 from worldcloner_ros.agent import PPOConfig, WorldClonerAgent
 from worldcloner_ros.agent.lifecycle import META_FILE, POLICY_FILE, RULES_FILE
 from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch, Outcome
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import WireError, default_codec
-from worldcloner_ros.nodes.topdown import TILE_PX
+from worldcloner_ros.nodes import qos
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import WireError, default_codec
+from worldcloner_ros.envs.topdown import TILE_PX
 from worldcloner_ros.world_model import RuleModel
 
 pytestmark = pytest.mark.ros
@@ -98,7 +99,8 @@ def _wait_status(system, client, what: str, condition) -> dict:
 def test_policy_node_deploys_the_checkpoint_and_drives_env_node(system, ros_client) -> None:
     status = _wait_status(system, ros_client, "policy deployed and stepping", lambda s: s.get("mode") == "deploy" and s["real_steps"] > 0)
     assert status["env_id"] == ENV_ID and not status["novelty_seen"]
-    _wait_status(system, ros_client, "the rule set replica", lambda s: s.get("rules_version") is not None)
+    status = _wait_status(system, ros_client, "the rule set replica", lambda s: s.get("rules_version") is not None)
+    assert status["rules_session"], "the replica names the rule model session it came from"
     assert _first_event(system) is None, "no novelty event before injection"
     image = ros_client.wait_for(lambda: system["images"] and system["images"][-1], "a viewer image", procs=system["procs"])
     assert image.encoding == "rgb8" and image.width == image.height == 8 * TILE_PX and len(image.data) == image.step * image.height

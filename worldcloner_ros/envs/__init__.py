@@ -30,6 +30,7 @@ from worldcloner_ros.envs.novgrid import (
     NovGridEnv,
     NoveltySchedule,
     NoveltySwitch,
+    feature_schema_of,
     register_envs,
 )
 from worldcloner_ros.envs.renderer import ViewRenderer, render_observation
@@ -66,6 +67,7 @@ __all__ = [
     "doorkey_schema",
     "extract_layout",
     "extract_state",
+    "feature_schema_of",
     "minigrid_reward",
     "navigation_schema",
     "register_envs",

@@ -15,6 +15,7 @@ episode on.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, ClassVar, SupportsFloat
 
 import numpy as np
@@ -301,6 +302,14 @@ ENV_IDS: dict[str, type[NovGridEnv]] = {
     "NovGrid-LavaHurts-8x8-v0": LavaHurtsEnv,
     "NovGrid-Empty-8x8-v0": EmptyNovEnv,
 }
+
+
+@lru_cache(maxsize=None)
+def feature_schema_of(env_id: str) -> FeatureSchema:
+    """The symbolic state schema of a registered NovGrid id (ValueError for any other id)."""
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env id {env_id!r}; expected one of {sorted(ENV_IDS)}")
+    return ENV_IDS[env_id]().feature_schema
 
 
 def register_envs() -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from worldcloner_ros.agent import AdaptationConfig, Mode, NoRuleChoice
+from worldcloner_ros.agent.lifecycle import META_FILE
 
 #: Paper name -> registered gymnasium id.
 NOVELTIES: dict[str, str] = {
@@ -82,3 +83,12 @@ def setting(name: str) -> AdaptationConfig:
 def shipped_checkpoint(novelty: str) -> Path:
     env_id(novelty)
     return CHECKPOINT_ROOT / novelty
+
+
+def shipped_checkpoint_of_env(env: str) -> Path | None:
+    """The pretrained checkpoint shipped for gymnasium id ``env`` (``checkpoints/<novelty>/``), if any."""
+    for novelty, novelty_env in NOVELTIES.items():
+        path = shipped_checkpoint(novelty)
+        if novelty_env == env and (path / META_FILE).is_file():
+            return path
+    return None

@@ -1,137 +1,64 @@
-"""Env steps per second through the nodes (actions -> env_node -> transitions) beside the same
-core env stepped in-process, for several numbers of env copies.
+"""``scripts/bench_ros``: env steps per second through a real env_node process beside the same
+env in-process (``experiments/bench_ros.py`` has the timing, the table and the options).
 
-The in-process side runs before and after the ROS side and the faster run is kept. The ROS
-side is what policy_node sees: a :class:`RosBatchEnv` in this process drives a real env_node
-process (loopback discovery, private domain id), so each step pays for the action
-encode, the env step, the transition encode + validate, DDS, and the decode + validate on
-the way back. Latency is per lockstep batch step.
+The ROS side is what policy_node sees: a :class:`RosBatchEnv` under a small node in this
+process drives env_node (loopback discovery, private domain id).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
 import tempfile
-import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
 
-import numpy as np
+import rclpy
+from rclpy.node import Node
 
-from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
-from worldcloner_ros.experiments.provenance import provenance
-from worldcloner_ros.nodes import names
-from worldcloner_ros.nodes.codec import default_codec
-from worldcloner_ros.nodes.launcher import NodeProcess, private_domain_id
+from worldcloner_ros.experiments import bench_ros as bench
+from worldcloner_ros.nodes.ros_batch_env import RosBatchEnv
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.launcher import NodeProcess, private_domain_id
 
-DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"
-#: Up to 256 copies: the per-message cost is fixed, so the ratio falls as batches grow.
-DEFAULT_COPIES = (1, 8, 32, 64, 128, 256)
-DEFAULT_BATCHES = 1000
-#: Untimed batches first (caches, DDS matching, allocator).
-WARMUP_BATCHES = 50
 #: Seconds for env_node to come up and answer.
 READY_TIMEOUT_S = 60.0
-#: Targets from the issue (printed beside the numbers, never asserted).
-TARGET_STEPS_PER_S = 5000
-TARGET_RATIO = 2.0
-PERCENTILES = (50, 99)
 
 
-def _timed(step: Callable[[np.ndarray], Any], num_envs: int, batches: int, seed: int) -> dict[str, float]:
-    rng = np.random.default_rng(seed)
-    actions = rng.integers(0, NUM_ACTIONS, (WARMUP_BATCHES + batches, num_envs))
-    for a in actions[:WARMUP_BATCHES]:
-        step(a)
-    latencies = np.empty(batches)
-    start = time.perf_counter()
-    for i, a in enumerate(actions[WARMUP_BATCHES:]):
-        t0 = time.perf_counter()
-        step(a)
-        latencies[i] = time.perf_counter() - t0
-    seconds = time.perf_counter() - start
-    out = {"steps_per_s": num_envs * batches / seconds, "seconds": seconds}
-    out.update({f"p{p}_ms": float(np.percentile(latencies, p) * 1e3) for p in PERCENTILES})
-    return out
+class BenchNode(Node):
+    """The driver's node: a RosBatchEnv on env_node's topics and reset service."""
+
+    def __init__(self, context: rclpy.Context, env_id: str) -> None:
+        super().__init__("bench_ros", namespace=names.NAMESPACE, context=context)
+        self.env = RosBatchEnv(self, env_id, step_timeout_s=5.0, max_resends=3, ready_timeout_s=READY_TIMEOUT_S,
+                               on_reject=lambda error, where: self.get_logger().error(f"{where}: {error}"))
+
+    def close(self) -> None:
+        self.env.close()
+        self.destroy_node()
 
 
-def bench_in_process(env_id: str, num_envs: int, batches: int, seed: int) -> dict[str, float]:
-    env = NovGridBatch(env_id, num_envs, seed=seed)
-    env.reset()
-    return _timed(env.step, num_envs, batches, seed)
-
-
-def bench_ros(env_id: str, num_envs: int, batches: int, seed: int, log_dir: Path) -> dict[str, float]:
-    """Start env_node with ``num_envs`` copies and drive it with a RosBatchEnv."""
-    import rclpy
-
-    from worldcloner_ros.nodes.ros_batch_env import RosBatchEnv
-
+def bench_through_ros(env_id: str, num_envs: int, batches: int, seed: int, log_dir: Path) -> dict[str, float]:
+    """Start env_node with ``num_envs`` copies and time a RosBatchEnv driving it."""
     domain = private_domain_id(f"bench_ros/{num_envs}")
     env_node = NodeProcess("env_node", {"env_id": env_id, "num_envs": num_envs, "seed": seed, "render_rate_hz": 0.0}, domain, log_dir).start()
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
-    node = rclpy.create_node("bench_ros", namespace=names.NAMESPACE, context=context)
-    env = RosBatchEnv(node, env_id, default_codec(), step_timeout_s=5.0, max_resends=3, ready_timeout_s=READY_TIMEOUT_S,
-                      on_reject=lambda e, where: node.get_logger().error(f"{where}: {e}"))
+    node = BenchNode(context, env_id)
     try:
-        env.reset()
-        result = _timed(env.step, num_envs, batches, seed)
-        result.update({k: int(v) for k, v in env.counts.items()})
+        node.env.reset()
+        result = bench.timed(node.env.step, num_envs, batches, seed)
+        result.update({k: int(v) for k, v in node.env.counts.items()})
         return result
     finally:
-        env.close()
-        node.destroy_node()
+        node.close()
         rclpy.try_shutdown(context=context)
         env_node.stop()
 
 
-def run_bench(env_id: str, copies: Sequence[int], batches: int, seed: int, log_dir: Path) -> dict[str, Any]:
-    rows = []
-    for n in copies:
-        # in-process before and after the ROS run, the faster one kept: on a loaded machine a
-        # sub-second run can hit a slow moment, and the ratio should not flatter the wire
-        before = bench_in_process(env_id, n, batches, seed)
-        ros = bench_ros(env_id, n, batches, seed, log_dir)
-        local = max(before, bench_in_process(env_id, n, batches, seed), key=lambda r: r["steps_per_s"])
-        rows.append({"num_envs": n, "in_process": local, "ros": ros, "ratio": local["steps_per_s"] / ros["steps_per_s"]})
-    result = {"env_id": env_id, "batches": batches, "seed": seed, "rows": rows,
-              "targets": {"ros_steps_per_s": TARGET_STEPS_PER_S, "ratio_at_most": TARGET_RATIO}, **provenance()}
-    result["machine"]["load_average_1_5_15"] = [round(v, 2) for v in os.getloadavg()]
-    return result
-
-
-def format_table(result: dict[str, Any]) -> str:
-    lines = [f"env steps/s, {result['env_id']}, {result['batches']} timed lockstep batches per row",
-             f"{'copies':>6} {'in-process':>12} {'through ROS':>12} {'ratio':>6} {'ROS p50 ms':>10} {'ROS p99 ms':>10} {'local p50 ms':>12}"]
-    for row in result["rows"]:
-        local, ros = row["in_process"], row["ros"]
-        lines.append(f"{row['num_envs']:>6} {local['steps_per_s']:>12,.0f} {ros['steps_per_s']:>12,.0f} {row['ratio']:>5.1f}x "
-                     f"{ros['p50_ms']:>10.2f} {ros['p99_ms']:>10.2f} {local['p50_ms']:>12.3f}")
-    best = max(result["rows"], key=lambda r: r["ros"]["steps_per_s"])
-    lines.append(f"targets: >= {TARGET_STEPS_PER_S:,} steps/s through ROS batched (best: {best['ros']['steps_per_s']:,.0f} at {best['num_envs']} copies), "
-                 f"within {TARGET_RATIO:.0f}x of in-process (at {best['num_envs']} copies: {best['ratio']:.1f}x)")
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="bench_ros", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env-id", default=DEFAULT_ENV, help=f"NovGrid env id (default {DEFAULT_ENV})")
-    parser.add_argument("--copies", type=int, nargs="+", default=list(DEFAULT_COPIES), help="numbers of env copies to measure (default 1 8 32 64 128 256)")
-    parser.add_argument("--batches", type=int, default=DEFAULT_BATCHES, help=f"timed lockstep batches per measurement (default {DEFAULT_BATCHES})")
-    parser.add_argument("--seed", type=int, default=0, help="env and action seed")
-    parser.add_argument("--out", type=Path, default=Path("results/bench_ros.json"), help="results JSON (default results/bench_ros.json)")
-    args = parser.parse_args(argv)
-    if args.batches < 1 or any(n < 1 for n in args.copies):
-        parser.error("--batches and every --copies value must be >= 1")
+    args = bench.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_ros_") as logs:
-        result = run_bench(args.env_id, args.copies, args.batches, args.seed, Path(logs))
-    print(format_table(result))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+        result = bench.run_bench(args.env_id, args.copies, args.batches, args.seed,
+                                 lambda *spec: bench_through_ros(*spec, log_dir=Path(logs)))
+    bench.report(result, args.out)
 
 
 if __name__ == "__main__":

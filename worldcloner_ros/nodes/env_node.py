@@ -5,7 +5,7 @@ Subscribes ``/worldcloner/policy/actions`` (action_batch), publishes
 (episode_summary), a throttled ``/worldcloner/env/image`` and ``/diagnostics``; services
 ``/worldcloner/env/reset`` and ``/worldcloner/env/inject_novelty`` (std_srvs/Trigger, JSON in
 ``message``). The env is the core's ``NovGridBatch``; the seq protocol is
-:class:`~worldcloner_ros.nodes.env_server.LockstepEnvServer`.
+:class:`~worldcloner_ros.wire.env_server.LockstepEnvServer`.
 """
 
 from __future__ import annotations
@@ -16,11 +16,12 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from worldcloner_ros.envs import NovGridBatch
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import WireError, default_codec
-from worldcloner_ros.nodes.env_server import LockstepEnvServer
+from worldcloner_ros.envs.topdown import render_topdown
+from worldcloner_ros.nodes import qos
 from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
-from worldcloner_ros.nodes.topdown import render_topdown
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import WireError
+from worldcloner_ros.wire.env_server import LockstepEnvServer
 
 #: Parameter value meaning "never" for the scheduled novelty injection.
 NEVER = -1
@@ -52,7 +53,7 @@ class EnvNode(Node):
             novelty_episode=None if p["novelty_episode"] == NEVER else p["novelty_episode"],
             novelty_step=None if p["novelty_step"] == NEVER else p["novelty_step"],
         )
-        self.server = LockstepEnvServer(env, p["env_id"], default_codec())
+        self.server = LockstepEnvServer(env, p["env_id"])
         self.server.reset()
         self._publish_episodes = p["publish_episodes"]
         self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "lockstep env")

@@ -23,14 +23,15 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from worldcloner_ros.agent.lifecycle import META_FILE, WorldClonerAgent
-from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS, setting
-from worldcloner_ros.experiments.settings import shipped_checkpoint as novelty_checkpoint
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import WireError, default_codec
+from worldcloner_ros.agent.lifecycle import WorldClonerAgent
+from worldcloner_ros.envs import feature_schema_of
+from worldcloner_ros.experiments.settings import SETTINGS, setting, shipped_checkpoint_of_env
+from worldcloner_ros.nodes import qos
 from worldcloner_ros.nodes.ros_batch_env import LoopStopped, RosBatchEnv
 from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
-from worldcloner_ros.world_model import RuleModel
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import WireError
+from worldcloner_ros.wire.messages import CheckpointSaved, Expectation, NoveltyEventMessage, PolicyStatus, RuleSnapshot
 
 #: ``eta`` parameter value meaning "the setting's own mixing ratio".
 SETTING_ETA = -1.0
@@ -57,15 +58,6 @@ PARAMS = (
 )
 
 
-def shipped_checkpoint(env_id: str) -> Path | None:
-    """The pretrained checkpoint shipped for ``env_id`` (``checkpoints/<novelty>/``), if any."""
-    for novelty, novelty_env in NOVELTIES.items():
-        path = novelty_checkpoint(novelty)
-        if novelty_env == env_id and (path / META_FILE).is_file():
-            return path
-    return None
-
-
 class PolicyNode(Node):
     """Thin ROS front of the core agent; the agent owns every learning decision."""
 
@@ -73,16 +65,17 @@ class PolicyNode(Node):
         super().__init__(names.POLICY_NODE, namespace=names.NAMESPACE)
         p = declare_params(self, PARAMS)
         self.params = p
-        self.codec = default_codec()
+        self.expect = Expectation(p["env_id"], schema=feature_schema_of(p["env_id"]))
         self.env = RosBatchEnv(
-            self, p["env_id"], self.codec, step_timeout_s=p["step_timeout_s"], max_resends=p["max_resends"],
+            self, p["env_id"], step_timeout_s=p["step_timeout_s"], max_resends=p["max_resends"],
             ready_timeout_s=p["ready_timeout_s"], on_reject=lambda error, where: self.diagnostics.reject(error, where),
         )
         self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "policy", self.env.counts)
         wire = MutuallyExclusiveCallbackGroup()
-        self.checkpoint = Path(p["checkpoint"]) if p["checkpoint"] else shipped_checkpoint(p["env_id"])
+        self.checkpoint = Path(p["checkpoint"]) if p["checkpoint"] else shipped_checkpoint_of_env(p["env_id"])
         self.agent: WorldClonerAgent | None = None
         self.rules_version: int | None = None
+        self.rules_session: str | None = None
         self.novelty_seen = False
         self.stopped = False
         self._status = self.create_publisher(String, names.POLICY_STATUS, qos.POLICY_STATUS)
@@ -101,6 +94,7 @@ class PolicyNode(Node):
         """Build the agent on the ROS env, then iterate rollouts until the budget or shutdown."""
         p = self.params
         try:
+            self.get_logger().info(f"waiting for env_node ({self.env.reset_service}, up to {p['ready_timeout_s']:.0f} s)")
             self.env.reset()
             adaptation = replace(setting(p["setting"]), in_process_world_model=False)
             if p["eta"] != SETTING_ETA:
@@ -129,7 +123,7 @@ class PolicyNode(Node):
 
     def _on_novelty(self, msg: String) -> None:
         try:
-            event = self.codec.decode("novelty_event", msg.data)
+            event = NoveltyEventMessage.from_wire(msg.data, self.expect)
         except WireError as error:
             self.diagnostics.reject(error, self._novelty_topic)
             return
@@ -137,25 +131,23 @@ class PolicyNode(Node):
         self.novelty_seen = True
         self.env.post(lambda: self._adapt(event))
 
-    def _adapt(self, event: dict[str, Any]) -> None:
+    def _adapt(self, event: NoveltyEventMessage) -> None:
         assert self.agent is not None
         before = self.agent.phase
         self.agent.notify_novelty(event)
         if self.agent.phase is not before:
-            self.get_logger().warning(f"novelty event {event['event_index']}: {before.value} -> {self.agent.phase.value} (eta {self.agent.adaptation.eta})")
+            self.get_logger().warning(f"novelty event {event.event_index}: {before.value} -> {self.agent.phase.value} (eta {self.agent.adaptation.eta})")
         self.publish_status()
 
     def _on_rules(self, msg: String) -> None:
         try:
-            payload = self.codec.decode("rule_set", msg.data)
-            model = RuleModel.from_json(payload)
+            snapshot = RuleSnapshot.from_wire(msg.data, self.expect)
         except WireError as error:
             self.diagnostics.reject(error, self._rules_topic)
             return
         self.diagnostics.count("rule_snapshots_received")
-        self.rules_version = int(model.version)
-        model.learning = False  # a replica for imagination; the rule model node learns
-        self.env.post(lambda: self.agent is not None and self.agent.set_world_model(model))
+        self.rules_version, self.rules_session = snapshot.version, snapshot.session
+        self.env.post(lambda: self.agent is not None and self.agent.set_world_model(snapshot.model))
 
     def _on_save(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         out = self.params["checkpoint_out"]
@@ -166,7 +158,7 @@ class PolicyNode(Node):
         self._in_agent_thread(lambda: (self.save(Path(out)), done.set()))
         response.success = done.wait(timeout=SAVE_WAIT_S)
         if response.success:
-            response.message = self.codec.encode("checkpoint_saved", {"path": out, "real_steps": self._real_steps(), "mode": self._mode()})
+            response.message = CheckpointSaved(out, self._real_steps(), self._mode()).to_wire()
         else:
             response.message = f"agent thread did not reach a step within {SAVE_WAIT_S} s; not saved"
         return response
@@ -197,14 +189,11 @@ class PolicyNode(Node):
             return
         agent = self.agent
         returns = [] if agent is None else [float(r) for r in agent.episodes.returns[-RETURN_WINDOW:]]
-        self._status.publish(String(data=self.codec.encode("policy_status", {
-            "mode": self._mode(), "env_id": self.params["env_id"], "real_steps": self._real_steps(),
-            "imagined_steps": int(agent.imagined_steps) if agent else 0,
-            "policy_update_transitions": int(agent.update_transitions) if agent else 0,
-            "episodes": len(agent.episodes.returns) if agent else 0,
-            "mean_return": float(np.mean(returns)) if returns else None,
-            "rules_version": self.rules_version, "novelty_seen": self.novelty_seen,
-        })))
+        self._status.publish(String(data=PolicyStatus(
+            self._mode(), self.params["env_id"], self._real_steps(), int(agent.imagined_steps) if agent else 0,
+            int(agent.update_transitions) if agent else 0, len(agent.episodes.returns) if agent else 0,
+            float(np.mean(returns)) if returns else None, self.rules_version, self.rules_session, self.novelty_seen,
+        ).to_wire()))
 
     def close(self) -> None:
         """Stop the agent thread and save the checkpoint (SIGINT/SIGTERM path)."""

@@ -23,7 +23,7 @@ import queue
 import threading
 import time
 from collections import Counter
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import rclpy
@@ -32,10 +32,11 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from worldcloner_ros.envs import BatchStep
-from worldcloner_ros.envs.features import FeatureSchema, Layout
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import ActionBatch, Codec, EnvReset, Expectation, TransitionBatch, WireError
+from worldcloner_ros.envs import BatchStep, FeatureSchema, Layout, feature_schema_of
+from worldcloner_ros.nodes import qos
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import WireError
+from worldcloner_ros.wire.messages import ActionBatch, EnvReset, Expectation, TransitionBatch
 
 
 #: Longest single spin while waiting, so a stop request is seen promptly.
@@ -51,22 +52,23 @@ class LoopStopped(RuntimeError):
 class RosBatchEnv:
     """NovGridBatch's interface over env_node's topics and reset service."""
 
-    def __init__(self, parent: Node, env_id: str, codec: Codec, *, step_timeout_s: float, max_resends: int,
+    def __init__(self, parent: Node, env_id: str, *, step_timeout_s: float, max_resends: int,
                  ready_timeout_s: float, on_reject: Callable[[WireError, str], None]) -> None:
         self.node = rclpy.create_node(f"{parent.get_name()}_env", namespace=parent.get_namespace(), context=parent.context)
         self._executor = SingleThreadedExecutor(context=parent.context)
         self._executor.add_node(self.node)
         self.env_id = env_id
-        self.codec = codec
         self.step_timeout_s = step_timeout_s
         self.max_resends = max_resends
         self.ready_timeout_s = ready_timeout_s
         self.counts: Counter[str] = Counter()
         self._on_reject = on_reject
-        self._expect = Expectation(env_id=env_id)
+        self.schema: FeatureSchema = feature_schema_of(env_id)
+        self._expect = Expectation(env_id, schema=self.schema)
         self._actions = self.node.create_publisher(String, names.ACTIONS, qos.ACTIONS)
         self._transitions = self.node.create_subscription(String, names.TRANSITIONS, self._on_transitions, qos.TRANSITIONS)
         self._transitions_topic = self.node.resolve_topic_name(names.TRANSITIONS)
+        self.reset_service = self.node.resolve_service_name(names.RESET)
         self._awaited: tuple[str, int] | None = None
         self._reply: TransitionBatch | None = None
         self._posted: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
@@ -74,14 +76,13 @@ class RosBatchEnv:
         self.session = ""
         self.seq = 0
         self.num_envs = 0
-        self.schema: FeatureSchema | None = None
         self.layouts: list[Layout] = []
         self.states = np.zeros((0, 0), np.int32)
         self.total_steps = 0
         self.total_episodes = 0
         self.novelty_injected = False
         self._obs = np.zeros((0, 7, 7, 3), np.uint8)
-        self._layout_params: dict[str, Any] = {}
+        self._reset: EnvReset | None = None
 
     def close(self) -> None:
         self._executor.shutdown()
@@ -99,13 +100,11 @@ class RosBatchEnv:
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """New episodes in every copy (env_node's ``seed`` parameter seeds them, not ``seed``)."""
-        reply = EnvReset.from_wire(self.codec, self._call_reset(), self._expect)
+        reply = self._reset = EnvReset.from_wire(self._call_reset(), Expectation(self.env_id, schema=self.schema))
         self.session, self.seq = reply.session, reply.seq - 1
         self.num_envs = reply.num_envs
-        self.schema = FeatureSchema.from_json(reply.feature_schema)
-        self._expect = Expectation(env_id=self.env_id, num_envs=self.num_envs, num_features=len(self.schema))
-        self._layout_params = {"max_steps": reply.max_steps, "agent_view_size": reply.agent_view_size, "see_through_walls": reply.see_through_walls}
-        self.layouts = [self._layout(static) for static in reply.layouts]
+        self._expect = Expectation(self.env_id, self.num_envs, self.schema)
+        self.layouts = [reply.layout(static) for static in reply.layouts]
         self.states, self._obs = reply.states, reply.obs
         self.total_steps, self.total_episodes, self.novelty_injected = reply.total_steps, reply.total_episodes, reply.novelty_injected
         self.counts["resets"] += 1
@@ -116,7 +115,7 @@ class RosBatchEnv:
         """One lockstep step of every copy in env_node."""
         self._run_posted()
         actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
-        request = ActionBatch(self.seq + 1, self.env_id, actions).to_wire(self.codec)
+        request = ActionBatch(self.seq + 1, self.env_id, actions).to_wire()
         for attempt in range(self.max_resends + 1):
             batch = self._exchange(request, self.seq + 1)
             if batch is not None:
@@ -150,23 +149,18 @@ class RosBatchEnv:
         return True
 
     def _accept(self, batch: TransitionBatch) -> BatchStep:
-        prior_layouts = list(self.layouts)
-        terminal_obs = batch.obs.copy()
+        assert self._reset is not None
+        step = batch.with_layouts(list(self.layouts))
         for row, i in enumerate(batch.done_rows):
-            terminal_obs[i] = batch.terminal_obs[row]
-            self.layouts[i] = self._layout(batch.new_layouts[row])
-        states = batch.next_states.copy()
+            self.layouts[i] = self._reset.layout(batch.new_layouts[row])
+        states = step.next_states.copy()
         states[batch.done_rows] = batch.new_states
         self.seq = batch.seq
-        self.total_steps, self.total_episodes, self.novelty_injected = batch.total_steps, batch.total_episodes, batch.novelty_injected
-        self._obs = batch.obs
+        self.total_steps, self.total_episodes, self.novelty_injected = batch.total_steps, batch.total_episodes, step.novelty_injected
+        self._obs = step.obs
         self.states = states
         self.counts["transition_batches_accepted"] += 1
-        return BatchStep(
-            batch.prior_states, batch.actions.astype(np.int64), batch.next_states, batch.terminated, batch.goal_reached,
-            batch.truncated, batch.rewards, batch.obs, terminal_obs, batch.episode_returns, batch.episode_lengths.astype(np.int64),
-            batch.episode_index, batch.step_index, batch.novelty_injected, prior_layouts,
-        )
+        return step
 
     def _resynchronise(self) -> BatchStep:
         """env_node is not answering our seq: reset through the service, truncate every episode."""
@@ -214,15 +208,11 @@ class RosBatchEnv:
                                 self.ready_timeout_s):
             raise TimeoutError(f"{names.ACTIONS} / {names.TRANSITIONS} not matched with env_node within {self.ready_timeout_s} s")
 
-    def _layout(self, static: np.ndarray) -> Layout:
-        assert self.schema is not None
-        return Layout(self.schema, np.asarray(static, np.uint8), **self._layout_params)
-
     # -- this proxy's executor (the agent's thread, inside _spin_until) -------------------------
 
     def _on_transitions(self, msg: String) -> None:
         try:
-            batch = TransitionBatch.from_wire(self.codec, msg.data, self._expect)
+            batch = TransitionBatch.from_wire(msg.data, self._expect)
         except WireError as error:
             self._on_reject(error, self._transitions_topic)
             return

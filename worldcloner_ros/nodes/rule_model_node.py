@@ -6,7 +6,7 @@ latched) and ``/worldcloner/rules`` (rule_set snapshots, latched, when the versi
 services ``/worldcloner/rule_model/dump_rules`` (Trigger: the rule set JSON in ``message``) and
 ``/worldcloner/rule_model/set_learning`` (SetBool). The rule set is saved atomically to
 ``state_file`` and reloaded from it on restart. The logic is
-:class:`~worldcloner_ros.nodes.rule_server.RuleModelServer`.
+:class:`~worldcloner_ros.wire.rule_server.RuleModelServer`.
 """
 
 from __future__ import annotations
@@ -14,16 +14,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import gymnasium as gym
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
-import worldcloner_ros.envs  # noqa: F401  (registers the NovGrid gymnasium ids)
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import WireError, default_codec
-from worldcloner_ros.nodes.rule_server import RuleModelServer
+from worldcloner_ros.envs import feature_schema_of
+from worldcloner_ros.nodes import qos
 from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import WireError
+from worldcloner_ros.wire.rule_server import RuleModelServer
 
 #: Where the rule set is persisted when ``state_file`` is left empty (under ROS_HOME).
 DEFAULT_STATE_NAME = "worldcloner/rule_model.json"
@@ -54,15 +54,16 @@ class RuleModelNode(Node):
     def __init__(self) -> None:
         super().__init__(names.RULE_MODEL_NODE, namespace=names.NAMESPACE)
         p = declare_params(self, PARAMS)
-        schema = gym.make(p["env_id"]).unwrapped.feature_schema
+        schema = feature_schema_of(p["env_id"])
         state_file = Path(p["state_file"]) if p["state_file"] else _ros_home() / DEFAULT_STATE_NAME
         self.server = RuleModelServer(
-            schema, p["env_id"], default_codec(), state_file=state_file,
+            schema, p["env_id"], state_file=state_file,
             rules_file=Path(p["rules_file"]) if p["rules_file"] else None, learning=p["learning"],
             detector_n=p["detector_n"], freeze_after=p["freeze_after_transitions"], relearn_on_novelty=p["relearn_on_novelty"],
             generalise_novelty=p["generalise_novelty"],
         )
         self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model", self.server.counts)
+        self.diagnostics.values.update(session=self.server.session)
         self._novelty = self.create_publisher(String, names.NOVELTY, qos.NOVELTY)
         self._rules = self.create_publisher(String, names.RULES, qos.RULES)
         self._transitions_topic = self.resolve_topic_name(names.TRANSITIONS)
@@ -75,7 +76,7 @@ class RuleModelNode(Node):
         self._publish_rules()
         origin = f"reloaded from {self.server.loaded_from}" if self.server.loaded_from else "empty"
         mode = "learning" if self.server.model.learning else "frozen, detector on"
-        self.get_logger().info(f"rule model for {p['env_id']}: {len(self.server.model)} rules ({origin}), {mode}; saving to {state_file}")
+        self.get_logger().info(f"rule model for {p['env_id']}: {len(self.server.model)} rules ({origin}), {mode}; saving to {state_file} (session {self.server.session})")
 
     def _on_transitions(self, msg: String) -> None:
         try:

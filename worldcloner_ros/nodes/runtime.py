@@ -14,8 +14,9 @@ from rclpy._rclpy_pybind11 import RCLError  # rclpy exposes its C errors only he
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
-from worldcloner_ros.nodes import names, qos
-from worldcloner_ros.nodes.codec import RejectKind, WireError
+from worldcloner_ros.nodes import qos
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.codec import RejectKind, WireError
 
 #: Diagnostics publishing period unless a node's ``diagnostics_period_s`` says otherwise.
 DEFAULT_DIAGNOSTICS_PERIOD_S = 1.0

@@ -7,7 +7,6 @@ from worldcloner_ros.world_model.interval import FeatureSpace, Interval
 from worldcloner_ros.world_model.novelty_detector import DEFAULT_N, NoveltyDetector, NoveltyEvent, NoveltyTrigger
 from worldcloner_ros.world_model.rule import UNCHANGED, Effect, PreconditionBox, Rule
 from worldcloner_ros.world_model.rule_model import (
-    RULE_SET_SCHEMA,
     BatchPrediction,
     FrozenModelError,
     Prediction,
@@ -19,7 +18,6 @@ from worldcloner_ros.world_model.serialization import validate_rule_set
 
 __all__ = [
     "DEFAULT_N",
-    "RULE_SET_SCHEMA",
     "UNCHANGED",
     "BatchPrediction",
     "Effect",

@@ -15,8 +15,6 @@ import time
 from collections import Counter
 from typing import Callable, Sequence
 
-import numpy as np
-
 from worldcloner_ros.envs import ENV_IDS
 from worldcloner_ros.envs.streams import random_transitions
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel

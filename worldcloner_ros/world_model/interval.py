@@ -21,6 +21,8 @@ from worldcloner_ros.envs.features import FeatureKind, FeatureSchema
 
 #: Largest feature domain (number of values) a bitmask per feature can hold here.
 MAX_DOMAIN_SIZE = 62
+#: Largest feature code a schema may use (ordinal values are their own codes).
+MAX_FEATURE_CODE = 1023
 
 
 def low_bit(mask: int) -> int:
@@ -65,6 +67,9 @@ class FeatureSpace:
         too_big = [f.name for f, n in zip(schema.features, sizes) if n > MAX_DOMAIN_SIZE]
         if too_big:
             raise ValueError(f"schema {schema.name!r}: features {too_big} have more than {MAX_DOMAIN_SIZE} values; the interval bitmasks hold at most that")
+        out_of_range = [f.name for f in schema.features if f.low < 0 or f.high > MAX_FEATURE_CODE]
+        if out_of_range:
+            raise ValueError(f"schema {schema.name!r}: features {out_of_range} have codes outside 0..{MAX_FEATURE_CODE} (the per-value bitsets are indexed by code)")
         return cls(
             schema,
             tuple(f.kind is FeatureKind.ORDINAL for f in schema.features),

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -30,7 +30,6 @@ from worldcloner_ros.world_model.rule_model import Prediction, RuleModel
 
 #: Paper setting of the sensitivity hyperparameter n.
 DEFAULT_N = 2
-NOVELTY_EVENT_SCHEMA = "novelty_event/1"
 OUTCOME_FIELDS = ("terminated", "goal_reached")
 
 
@@ -62,7 +61,6 @@ class NoveltyEvent:
         """
         predicted = schema.state_to_json(self.predicted)
         return {
-            "schema": NOVELTY_EVENT_SCHEMA,
             "trigger": self.trigger.value,
             "rule_id": self.rule_id,
             "action": ACTION_NAMES[self.action],
@@ -74,6 +72,27 @@ class NoveltyEvent:
             "differing_features": list(self.differing_features),
             "observation_index": self.observation_index,
         }
+
+    @classmethod
+    def from_json(cls, schema: FeatureSchema, data: Mapping[str, Any]) -> "NoveltyEvent":
+        """Inverse of ``to_json`` (the derived features of ``predicted`` are the state's, as in
+        every prediction); ValueError naming what does not fit ``schema``."""
+        unknown = set(data["differing_features"]) - set(schema.names) - set(OUTCOME_FIELDS)
+        if unknown:
+            raise ValueError(f"differing_features {sorted(unknown)} are neither features of {schema.name!r} nor {OUTCOME_FIELDS}")
+        if data["action"] not in ACTION_NAMES:
+            raise ValueError(f"action {data['action']!r} is not one of {ACTION_NAMES}")
+        state = schema.state_from_json(data["state"])
+        readable = schema.state_to_json(state)
+        base = {f.name for f in schema.features if f.base}
+        if set(data["predicted"]) != base:
+            raise ValueError(f"predicted must name exactly the base features {sorted(base)}, got {sorted(data['predicted'])}")
+        return cls(
+            NoveltyTrigger(data["trigger"]), int(data["rule_id"]), state, ACTION_NAMES.index(data["action"]),
+            schema.state_from_json({**readable, **data["predicted"]}), schema.state_from_json(data["observed"]),
+            Outcome(**data["predicted_outcome"]), Outcome(**data["observed_outcome"]),
+            tuple(data["differing_features"]), int(data["observation_index"]),
+        )
 
 
 class NoveltyDetector:

@@ -97,7 +97,11 @@ class Effect(NamedTuple):
             if space.ordinal[i]:
                 if change is not None and set(change) != {"delta"}:
                     raise ValueError(f"effect on ordinal feature {feature.name!r} must be {{'delta': int}}, got {change!r}")
-                changes.append(0 if change is None else int(change["delta"]))
+                delta = 0 if change is None else int(change["delta"])
+                span = feature.high - feature.low
+                if not -span <= delta <= span:
+                    raise ValueError(f"effect on ordinal feature {feature.name!r}: delta {delta} outside -{span}..{span} (its domain {feature.low}..{feature.high})")
+                changes.append(delta)
             else:
                 if change is not None and set(change) != {"set"}:
                     raise ValueError(f"effect on categorical feature {feature.name!r} must be {{'set': value name}}, got {change!r}")

@@ -41,10 +41,9 @@ from worldcloner_ros.envs.features import STATE_DTYPE, FeatureSchema, Outcome
 from worldcloner_ros.envs.novgrid import ACTION_NAMES, NUM_ACTIONS
 from worldcloner_ros.world_model.interval import FeatureSpace, Interval, bits_of, high_bit, low_bit, masks_array, span
 from worldcloner_ros.world_model.rule import UNCHANGED, Effect, PreconditionBox, Rule
-from worldcloner_ros.world_model.serialization import validate_rule_set, write_atomic
+from worldcloner_ros.schemas import stamp
+from worldcloner_ros.world_model.serialization import RULE_SET, validate_rule_set, write_atomic
 
-#: Wire/persistence schema id of a serialised rule set.
-RULE_SET_SCHEMA = "rule_set/1"
 #: Bits per word of the compiled predict_batch tables.
 WORD_BITS = 64
 #: Relaxation tries the AABIs that would grow least, at most this many (a search bound:
@@ -682,51 +681,80 @@ class RuleModel:
                     for box in rule.boxes
                 ],
             })
-        return {
-            "schema": RULE_SET_SCHEMA,
+        return stamp(RULE_SET, {
             "feature_schema": self.schema.to_json(),
             "num_actions": self.num_actions,
             "version": self.version,
             "next_rule_id": self._next_rule_id,
             "rules": rules,
-        }
+        })
 
     @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> "RuleModel":
-        """Inverse of ``to_json`` (validates against the JSON Schema first)."""
+    def from_json(cls, data: Mapping[str, Any], schema: FeatureSchema | None = None) -> "RuleModel":
+        """Inverse of ``to_json``: validates against the JSON Schema, then checks that the rule
+        set is a model at all (known features and values, disjoint AABIs of one action, one
+        rule per action and effect set, counts per effect, fresh rule ids).
 
+        ``schema``: the env's feature schema; the rule set must then be a model of that env
+        (the same features, every action). Anything else raises ValueError naming the rule and
+        what was wrong; nothing else escapes.
+        """
         validate_rule_set(data)
-        model = cls(FeatureSchema.from_json(data["feature_schema"]), int(data["num_actions"]))
+        sent = FeatureSchema.from_json(data["feature_schema"])
+        if schema is not None and (sent != schema or data["num_actions"] != NUM_ACTIONS):
+            raise ValueError(f"rule set models schema {sent.name!r} with {data['num_actions']} actions; expected {schema.name!r} "
+                             f"({len(schema)} features: {', '.join(schema.names)}) with {NUM_ACTIONS}")
+        model = cls(sent, int(data["num_actions"]))
         for entry in data["rules"]:
-            action = ACTION_NAMES.index(entry["action"])
-            if action >= model.num_actions:
-                raise ValueError(f"rule {entry['id']}: action {entry['action']!r} outside the model's {model.num_actions} actions")
-            effects = [Effect.from_json(model.schema, model.space, e) for e in entry["effects"]]
-            rule = Rule(int(entry["id"]), model._check_action(action))
-            rule.counts = {e: int(spec["count"]) for e, spec in zip(effects, entry["effects"])}
-            model._rules[rule.id] = rule
-            model._by_key[(action, rule.support)] = rule
-            for spec in entry["precondition"]:
-                if len(spec["counts"]) != len(effects):
-                    raise ValueError(f"rule {rule.id}: precondition counts {spec['counts']} do not match its {len(effects)} effects")
-                interval = Interval.from_json(model.space, spec["interval"])
-                clash = model._index[action].overlapping(interval)
-                if clash:
-                    raise ValueError(f"rule {rule.id}: AABI {interval.to_json()} overlaps an AABI of rule {clash[0].rule.id} for the same action; AABIs of one action must be disjoint")
-                counts = {e: int(c) for e, c in zip(effects, spec["counts"]) if c}
-                model._add_box(rule, PreconditionBox(interval, rule, counts, prior=spec.get("prior", False)))
+            try:
+                model._load_rule(entry)
+            except KeyError as error:  # FeatureSchema.index: an unknown feature name
+                raise ValueError(f"rule {entry['id']}: {error.args[0]}") from None
+        if data["next_rule_id"] <= max(model._rules, default=-1):
+            raise ValueError(f"next_rule_id {data['next_rule_id']} is not above the highest rule id {max(model._rules)}")
         model.version = int(data["version"])
         model._next_rule_id = int(data["next_rule_id"])
         return model
+
+    def _load_rule(self, entry: Mapping[str, Any]) -> None:
+        """Add one serialised rule (``from_json``); ValueError or KeyError if it does not fit."""
+        rule_id, action = int(entry["id"]), ACTION_NAMES.index(entry["action"])
+        if action >= self.num_actions:
+            raise ValueError(f"rule {rule_id}: action {entry['action']!r} outside the model's {self.num_actions} actions")
+        if rule_id in self._rules:
+            raise ValueError(f"rule {rule_id}: a second rule with this id")
+        effects = [Effect.from_json(self.schema, self.space, e) for e in entry["effects"]]
+        if len(set(effects)) != len(effects):
+            raise ValueError(f"rule {rule_id}: the same effect listed twice")
+        rule = Rule(rule_id, self._check_action(action))
+        rule.counts = {e: int(spec["count"]) for e, spec in zip(effects, entry["effects"])}
+        if (action, rule.support) in self._by_key:
+            raise ValueError(f"rule {rule_id}: rule {self._by_key[(action, rule.support)].id} has the same action and effects (one rule each)")
+        self._rules[rule.id] = rule
+        self._by_key[(action, rule.support)] = rule
+        for spec in entry["precondition"]:
+            if len(spec["counts"]) != len(effects):
+                raise ValueError(f"rule {rule_id}: precondition counts {spec['counts']} do not match its {len(effects)} effects")
+            interval = Interval.from_json(self.space, spec["interval"])
+            clash = self._index[action].overlapping(interval)
+            if clash:
+                raise ValueError(f"rule {rule_id}: AABI {interval.to_json()} overlaps an AABI of rule {clash[0].rule.id} for the same action; AABIs of one action must be disjoint")
+            counts = {e: int(c) for e, c in zip(effects, spec["counts"]) if c}
+            self._add_box(rule, PreconditionBox(interval, rule, counts, prior=spec.get("prior", False)))
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the JSON rule set atomically (temp file in the same folder, then rename)."""
         write_atomic(path, json.dumps(self.to_json(), indent=1))
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "RuleModel":
+    def load(cls, path: str | os.PathLike[str], schema: FeatureSchema | None = None) -> "RuleModel":
+        """A rule set file (``from_json``: ValueError if it is not a valid one)."""
         with open(path) as f:
-            return cls.from_json(json.load(f))
+            try:
+                data = json.load(f)
+            except json.JSONDecodeError as error:
+                raise ValueError(f"{path}: not JSON ({error})") from None
+        return cls.from_json(data, schema)
 
 
 def _first_set_bit(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

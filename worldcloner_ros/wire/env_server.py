@@ -9,17 +9,14 @@ changes whenever the process restarts, so a driver can tell a restarted env from
 
 from __future__ import annotations
 
-import secrets
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from worldcloner_ros.nodes.codec import ActionBatch, Codec, EnvReset, Expectation, RejectKind, TransitionBatch, WireError
-
-#: Phase names on the wire (episode summaries).
-PRE_NOVELTY = "pre_novelty"
-POST_NOVELTY = "post_novelty"
+from worldcloner_ros.envs import NovGridBatch
+from worldcloner_ros.wire.codec import RejectKind, WireError
+from worldcloner_ros.wire.messages import ActionBatch, EnvReset, EpisodeSummary, Expectation, NoveltyInjection, TransitionBatch
+from worldcloner_ros.wire.sessions import new_session
 
 
 @dataclass(frozen=True)
@@ -32,13 +29,12 @@ class StepReply:
 
 
 class LockstepEnvServer:
-    """Wraps a ``NovGridBatch`` (or anything with its interface) for the wire."""
+    """Wraps a ``NovGridBatch`` for the wire."""
 
-    def __init__(self, env: Any, env_id: str, codec: Codec) -> None:
+    def __init__(self, env: NovGridBatch, env_id: str) -> None:
         self.env = env
         self.env_id = env_id
-        self.codec = codec
-        self.session = secrets.token_hex(8)
+        self.session = new_session()
         self.seq = 0
         self._last: StepReply | None = None
         self.expect = Expectation(env_id=env_id, num_envs=env.num_envs)
@@ -52,16 +48,16 @@ class LockstepEnvServer:
         self._last = None
         layout = self.env.layouts[0]
         return EnvReset(
-            seq=self.seq + 1, session=self.session, env_id=self.env_id, feature_schema=self.env.schema.to_json(),
+            seq=self.seq + 1, session=self.session, env_id=self.env_id, feature_schema=self.env.schema,
             max_steps=layout.max_steps, agent_view_size=layout.agent_view_size,
             see_through_walls=layout.see_through_walls, novelty_injected=bool(self.env.novelty_injected),
             total_steps=int(self.env.total_steps), total_episodes=int(self.env.total_episodes), obs=np.asarray(obs),
             states=np.asarray(self.env.states), layouts=np.stack([lay.static for lay in self.env.layouts]),
-        ).to_wire(self.codec)
+        ).to_wire()
 
     def handle_actions(self, text: str) -> StepReply:
         """Step for the next seq, republish for a repeated one; raise :class:`WireError` otherwise."""
-        actions = ActionBatch.from_wire(self.codec, text, self.expect)
+        actions = ActionBatch.from_wire(text, self.expect)
         if actions.seq == self.seq and self._last is not None:
             return StepReply(self._last.text, self._last.batch, repeated=True)
         if actions.seq != self.seq + 1:
@@ -71,16 +67,13 @@ class LockstepEnvServer:
                 "call the env reset service to resynchronise",
             )
         step = self.env.step(actions.actions)
-        done = np.flatnonzero(np.asarray(step.terminated) | np.asarray(step.truncated))
+        done = np.flatnonzero(step.done)
         layouts = self.env.layouts
         new_layouts = np.stack([layouts[i].static for i in done]) if len(done) else np.zeros((0,) + layouts[0].static.shape, np.uint8)
         self.seq += 1
-        batch = TransitionBatch.from_step(
-            step, seq=self.seq, session=self.session, env_id=self.env_id,
-            total_steps=self.env.total_steps, total_episodes=self.env.total_episodes,
-            new_states=np.asarray(self.env.states)[done], new_layouts=new_layouts,
-        )
-        self._last = StepReply(batch.to_wire(self.codec), batch, repeated=False)
+        batch = TransitionBatch(self.seq, self.session, self.env_id, self.env.total_steps, self.env.total_episodes, step,
+                                np.asarray(self.env.states)[done], new_layouts)
+        self._last = StepReply(batch.to_wire(), batch, repeated=False)
         return self._last
 
     def inject_novelty(self) -> str:
@@ -88,20 +81,9 @@ class LockstepEnvServer:
         already = bool(self.env.novelty_injected)
         if not already:
             self.env.inject_novelty()
-        return self.codec.encode("novelty_injection", {
-            "env_id": self.env_id, "novelty_injected": bool(self.env.novelty_injected), "already_injected": already,
-            "total_steps": int(self.env.total_steps), "total_episodes": int(self.env.total_episodes), "seq": self.seq,
-        })
+        return NoveltyInjection(self.env_id, bool(self.env.novelty_injected), already, int(self.env.total_steps),
+                                int(self.env.total_episodes), self.seq).to_wire()
 
     def episode_summaries(self, batch: TransitionBatch) -> list[str]:
         """One ``episode_summary`` payload per episode that ended in ``batch``."""
-        phase = POST_NOVELTY if batch.novelty_injected else PRE_NOVELTY
-        return [
-            self.codec.encode("episode_summary", {
-                "env_id": self.env_id, "env_copy": int(i), "episode_index": int(batch.episode_index[i]),
-                "return": float(batch.episode_returns[i]), "length": int(batch.episode_lengths[i]),
-                "goal_reached": bool(batch.goal_reached[i]), "truncated": bool(batch.truncated[i]),
-                "phase": phase, "total_steps": int(batch.total_steps), "seq": int(batch.seq),
-            })
-            for i in batch.done_rows
-        ]
+        return [EpisodeSummary.of(batch, i).to_wire() for i in batch.done_rows]

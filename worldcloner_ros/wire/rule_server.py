@@ -15,18 +15,16 @@ from __future__ import annotations
 import json
 from collections import Counter
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from worldcloner_ros.envs import Outcome
 from worldcloner_ros.envs.features import FeatureSchema
-from worldcloner_ros.nodes.codec import Codec, Expectation, TransitionBatch
+from worldcloner_ros.wire.messages import Expectation, NoveltyEventMessage, RuleModelStatus, RuleSnapshot, TransitionBatch
+from worldcloner_ros.wire.sessions import new_session
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel
 from worldcloner_ros.world_model.serialization import write_atomic
 
-#: Wire name of a rule set snapshot (engineer B's schema).
-RULE_SET = "rule_set"
 #: Suffix of the file beside the state file that keeps the learn/frozen switch.
 MODE_SUFFIX = ".mode.json"
 
@@ -38,7 +36,6 @@ class RuleModelServer:
         self,
         schema: FeatureSchema,
         env_id: str,
-        codec: Codec,
         *,
         state_file: Path | None,
         rules_file: Path | None,
@@ -48,21 +45,21 @@ class RuleModelServer:
         relearn_on_novelty: bool,
         generalise_novelty: bool = False,
     ) -> None:
-        self.codec = codec
         self.env_id = env_id
+        self.session = new_session()
         self.schema = schema
         self.state_file = state_file
         self.freeze_after = freeze_after
         self.relearn_on_novelty = relearn_on_novelty
         self.detector_n = detector_n
         self.counts: Counter[str] = Counter()
-        self.expect = Expectation(env_id=env_id, num_features=len(schema), state_lows=schema.lows, state_highs=schema.highs)
+        self.expect = Expectation(env_id=env_id, schema=schema)
         self.loaded_from: Path | None = None
         if state_file is not None and state_file.exists():
-            self.model, self.loaded_from = RuleModel.load(state_file), state_file
+            self.model, self.loaded_from = RuleModel.load(state_file, schema), state_file
             self.model.learning = _read_mode(state_file, default=learning)
         elif rules_file is not None:
-            self.model, self.loaded_from = RuleModel.load(rules_file), rules_file
+            self.model, self.loaded_from = RuleModel.load(rules_file, schema), rules_file
             self.model.learning = False  # a shipped rule set is a converged one: deploy it frozen
         else:
             self.model = RuleModel(schema)
@@ -81,7 +78,7 @@ class RuleModelServer:
         """Learn from or check one transition batch; the novelty event payloads it raised.
 
         Raises ``WireError`` if the batch is invalid."""
-        batch = TransitionBatch.from_wire(self.codec, text, self.expect)
+        batch = TransitionBatch.from_wire(text, self.expect)
         if batch.session != self._session:
             self._session, self._last_seq = batch.session, batch.seq - 1
             self.counts["env_sessions"] += 1
@@ -99,8 +96,9 @@ class RuleModelServer:
         return events
 
     def _observe(self, batch: TransitionBatch, i: int) -> str | None:
-        state, action, next_state = batch.prior_states[i], int(batch.actions[i]), batch.next_states[i]
-        outcome = Outcome(terminated=bool(batch.terminated[i]), goal_reached=bool(batch.goal_reached[i]))
+        step = batch.step
+        state, action, next_state = step.prior_states[i], int(step.actions[i]), step.next_states[i]
+        outcome = Outcome(terminated=bool(step.terminated[i]), goal_reached=bool(step.goal_reached[i]))
         self.transitions_seen += 1
         if self.model.learning:
             self._learn(state, action, next_state, outcome)
@@ -111,11 +109,7 @@ class RuleModelServer:
         event = self.detector.observe(state, action, next_state, outcome)
         if event is None:
             return None
-        text = self.codec.encode("novelty_event", {
-            "event_index": self.novelty_events, "env_id": self.env_id, "env_copy": i, "transition_seq": batch.seq,
-            "detected_at_step": batch.total_steps, "rules_version": self.model.version,
-            "event": _without_schema_tag(event.to_json(self.schema)),
-        })
+        text = NoveltyEventMessage(self.novelty_events, self.env_id, i, batch.seq, batch.total_steps, self.model.version, event).to_wire()
         self.novelty_events += 1
         if self.relearn_on_novelty:
             self.set_learning(True)
@@ -138,14 +132,12 @@ class RuleModelServer:
         return self.status()
 
     def status(self) -> str:
-        return self.codec.encode("rule_model_status", {
-            "learning": bool(self.model.learning), "rules_version": int(self.model.version), "num_rules": len(self.model),
-            "transitions_seen": self.transitions_seen, "novelty_events": self.novelty_events,
-        })
+        return RuleModelStatus(self.session, bool(self.model.learning), self.version, len(self.model), self.transitions_seen,
+                               self.novelty_events).to_wire()
 
     def rule_set(self) -> str:
-        """The rule set as a ``rule_set`` payload (dump_rules reply and rules topic)."""
-        return self.codec.encode(RULE_SET, _without_schema_tag(self.model.to_json()))
+        """The rule set as a ``rule_snapshot`` payload (dump_rules reply and rules topic)."""
+        return RuleSnapshot(self.session, self.model).to_wire()
 
     @property
     def version(self) -> int:
@@ -160,11 +152,6 @@ class RuleModelServer:
         self._saved_version = self.model.version
         self.counts["saves"] += 1
         return True
-
-
-def _without_schema_tag(payload: dict[str, Any]) -> dict[str, Any]:
-    """The codec stamps ``"schema"`` itself (and an event inside an envelope needs none)."""
-    return {k: v for k, v in payload.items() if k != "schema"}
 
 
 def _mode_file(state_file: Path) -> Path:

@@ -1,0 +1,44 @@
+"""The package's layers by folder, checked on the source: rclpy only under nodes/ (and every
+module there is rclpy code), and no layer imports one above it."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "worldcloner_ros"
+#: Bottom to top: a module may import its own layer and the ones before it.
+LAYERS = ("schemas", "envs", "world_model", "metrics", "agent", "wire", "experiments", "nodes")
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    names |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module and node.level == 0}
+    return names
+
+
+def _layer(path: Path) -> str:
+    return path.relative_to(PACKAGE).parts[0].removesuffix(".py")
+
+
+def _modules() -> list[Path]:
+    return [p for p in sorted(PACKAGE.rglob("*.py")) if p.name != "__init__.py" or p.parent != PACKAGE]
+
+
+def test_rclpy_is_imported_only_under_nodes_and_every_module_there_uses_it() -> None:
+    for path in _modules():
+        ros = any(name == "rclpy" or name.startswith("rclpy.") for name in _imports(path))
+        if _layer(path) == "nodes" and path.name != "__init__.py":
+            assert ros, f"{path.relative_to(PACKAGE)} is rclpy-free: it belongs in wire/ or the core"
+        elif _layer(path) != "nodes":
+            assert not ros, f"{path.relative_to(PACKAGE)} imports rclpy outside nodes/"
+
+
+def test_no_layer_imports_a_layer_above_it() -> None:
+    for path in _modules():
+        own = LAYERS.index(_layer(path))
+        for name in _imports(path):
+            parts = name.split(".")
+            if parts[0] == "worldcloner_ros" and len(parts) > 1 and parts[1] in LAYERS:
+                assert LAYERS.index(parts[1]) <= own, f"{path.relative_to(PACKAGE)} ({LAYERS[own]}) imports {name} from a layer above"

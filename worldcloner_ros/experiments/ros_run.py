@@ -1,0 +1,203 @@
+"""The main job's scenario without ROS: its options, the three nodes it starts, what it
+records while watching them, what it prints, and the summary, metrics and plot at the end.
+
+The rclpy side (start the processes, watch the topics, call the inject service, stop the
+nodes) is ``nodes/main_job.py``; everything it learns arrives here as typed wire messages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from worldcloner_ros.agent.lifecycle import META_FILE, RULES_FILE
+from worldcloner_ros.experiments.provenance import provenance
+from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS, env_id, shipped_checkpoint
+from worldcloner_ros.metrics import EpisodeLog, adaptive_efficiency, asymptotic_performance, moving_average, pre_novelty_performance
+from worldcloner_ros.wire.messages import EpisodeSummary, NoveltyEventMessage, NoveltyInjection, PolicyStatus
+from worldcloner_ros.wire.rule_server import MODE_SUFFIX
+
+DEFAULT_NOVELTY = "LavaHurts"  # detected in ~20 steps, adapted in ~1E5 (fits 10 minutes here)
+DEFAULT_PRE_STEPS = 20_000
+DEFAULT_ADAPT_STEPS = 150_000
+DEFAULT_NUM_ENVS = 16
+DEFAULT_TIME_LIMIT_S = 540.0
+#: Episodes per printed pre-novelty line.
+PRINT_EVERY_EPISODES = 100
+#: Episodes averaged for "final return".
+FINAL_EPISODES = 100
+#: Seconds without any progress (episodes, status) before the job gives up.
+STALL_S = 120.0
+#: Progress bar refresh on a terminal / into a log file (seconds).
+PROGRESS_TTY_S, PROGRESS_LOG_S = 0.5, 10.0
+RESULTS_FILE = "results.json"
+PLOT_FILE = "returns.png"
+
+
+@dataclass
+class RunRecord:
+    """What the nodes said during the run (filled from their topics and service replies)."""
+
+    episodes: EpisodeLog = field(default_factory=EpisodeLog)
+    events: list[NoveltyEventMessage] = field(default_factory=list)
+    status: PolicyStatus | None = None
+    injection: NoveltyInjection | None = None
+    progress_at: float = field(default_factory=time.monotonic)
+
+    def add_episode(self, episode: EpisodeSummary) -> None:
+        self.episodes.add(episode.total_steps, episode.episode_return, episode.length)
+        self.progress_at = time.monotonic()
+
+    def set_status(self, status: PolicyStatus) -> None:
+        self.status = status
+        self.progress_at = time.monotonic()
+
+    @property
+    def mode(self) -> str | None:
+        return None if self.status is None else self.status.mode
+
+    def stalled(self) -> bool:
+        return time.monotonic() - self.progress_at > STALL_S
+
+
+def node_specs(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
+    """(executable, parameters) of env_node, rule_model_node and policy_node for this run; a
+    stale rule model state file of an earlier run is removed (a run starts from the shipped set)."""
+    state = args.out / "rule_model_state.json"
+    for stale in (state, state.with_name(state.name + MODE_SUFFIX)):
+        stale.unlink(missing_ok=True)
+    env = env_id(args.novelty)
+    return [
+        ("env_node", {"env_id": env, "num_envs": args.num_envs, "seed": args.seed}),
+        ("rule_model_node", {"env_id": env, "rules_file": str(args.checkpoint / RULES_FILE), "state_file": str(state),
+                             "generalise_novelty": SETTINGS[args.setting].generalise_novelty}),
+        ("policy_node", {"env_id": env, "checkpoint": str(args.checkpoint), "setting": args.setting, "seed": args.seed,
+                         "checkpoint_out": str(args.out / "checkpoint")}),
+    ]
+
+
+def pre_novelty_lines(record: RunRecord, printed: int) -> Iterator[str]:
+    """One line per PRINT_EVERY_EPISODES episodes finished since ``printed`` episodes."""
+    while len(record.episodes) >= printed + PRINT_EVERY_EPISODES:
+        printed += PRINT_EVERY_EPISODES
+        window = record.episodes.returns[printed - PRINT_EVERY_EPISODES:printed]
+        yield f"[pre-novelty] episodes {printed:5d}, env steps {record.episodes.end_steps[printed - 1]:7d}: mean return {np.mean(window):.3f}"
+
+
+def detection_lines(event: NoveltyEventMessage, injection: NoveltyInjection) -> list[str]:
+    """Which rule broke, in what state, what was predicted and observed."""
+    inner = event.readable()
+    state = ", ".join(f"{k}={v}" for k, v in inner["state"].items())
+    return [
+        f"[novelty] detected {event.detected_at_step - injection.total_steps} env steps after injection "
+        f"({inner['trigger'].replace('_', ' ')}, env copy {event.env_copy})",
+        f"[novelty] rule {inner['rule_id']} broke: action '{inner['action']}' in state {state}",
+        f"[novelty] predicted {inner['predicted_outcome']}, observed {inner['observed_outcome']}; differing: {', '.join(inner['differing_features']) or 'none'}",
+    ]
+
+
+def adaptation_postfix(record: RunRecord, start: int) -> dict[str, Any]:
+    """The progress bar's live numbers: 10-episode mean return after ``start``, imagined steps."""
+    post = [r for s, r in zip(record.episodes.end_steps, record.episodes.returns) if s > start]
+    return {"ma10": f"{np.mean(post[-10:]):.3f}" if post else "-", "imagined": record.status.imagined_steps if record.status else 0}
+
+
+def summary(args: argparse.Namespace, record: RunRecord, event: NoveltyEventMessage | None, wall_s: float,
+            exit_codes: dict[str, int | None]) -> dict[str, Any]:
+    """The results JSON: the scenario, detection delay, the paper's metrics, provenance."""
+    injected = record.injection.total_steps if record.injection else None
+    pre, post = record.episodes.split(injected) if injected is not None else (record.episodes, EpisodeLog())
+    return {
+        "novelty": args.novelty, "env_id": env_id(args.novelty), "setting": args.setting, "seed": args.seed,
+        "num_envs": args.num_envs, "checkpoint": str(args.checkpoint), "pre_steps": args.pre_steps,
+        "adapt_steps": args.adapt_steps, "injected_at_step": injected,
+        "detection_delay": None if event is None or injected is None else event.detected_at_step - injected,
+        "false_detections": sum(1 for e in record.events if injected is None or e.detected_at_step < injected),
+        "novelty_event": None if event is None else event.body(),
+        "pre_novelty_performance": pre_novelty_performance(pre) if len(pre) else None,
+        "asymptotic_performance": asymptotic_performance(post) if len(post) else None,
+        "real_steps_to_adapt": adaptive_efficiency(post, injected) if len(post) else None,
+        "final_return": float(np.mean(post.returns[-FINAL_EPISODES:])) if len(post) else None,
+        "policy_status": {} if record.status is None else record.status.body(),
+        "episodes": record.episodes.to_json(), "wall_s": round(wall_s, 1), "exit_codes": exit_codes, **provenance(),
+    }
+
+
+def plot(record: RunRecord, result: dict[str, Any], out: Path) -> Path:
+    """Return vs real steps, with the injection and detection marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, returns = np.asarray(record.episodes.end_steps), np.asarray(record.episodes.returns)
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    ax.scatter(steps, returns, s=4, alpha=0.25, label="episode return")
+    if len(returns) >= 10:
+        ax.plot(steps[9:], moving_average(returns, 10), color="black", lw=1.2, label="10-episode moving average")
+    if result["injected_at_step"] is not None:
+        ax.axvline(result["injected_at_step"], color="red", ls="--", label="novelty injected")
+    if result["detection_delay"] is not None:
+        ax.axvline(result["injected_at_step"] + result["detection_delay"], color="orange", ls=":", label="novelty detected")
+    ax.set(xlabel="real env steps (all copies)", ylabel="return", ylim=(-0.02, 1.02),
+           title=f"{result['novelty']} over ROS 2: WorldCloner ({result['setting']} setting)")
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    path = out / PLOT_FILE
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def summary_lines(result: dict[str, Any]) -> list[str]:
+    def fmt(value: Any, spec: str = "") -> str:
+        return "n/a" if value is None else format(value, spec)
+
+    status = result["policy_status"]
+    return [
+        "[summary] -------------------------------------------------------------",
+        f"[summary] {result['novelty']} over ROS 2, setting {result['setting']}, {result['num_envs']} env copies, {result['wall_s']} s wall",
+        f"[summary] pre-novelty return      {fmt(result['pre_novelty_performance'], '.3f')}",
+        f"[summary] detection delay         {fmt(result['detection_delay'])} env steps (false detections: {result['false_detections']})",
+        f"[summary] real steps to adapt     {fmt(result['real_steps_to_adapt'])} (10-episode MA reaches 95% of the asymptote {fmt(result['asymptotic_performance'], '.3f')})",
+        f"[summary] final return            {fmt(result['final_return'], '.3f')} (last {FINAL_EPISODES} episodes)",
+        f"[summary] imagined steps          {status.get('imagined_steps')}, policy-update transitions {status.get('policy_update_transitions')}",
+        f"[summary] node exit codes         {result['exit_codes']}",
+    ]
+
+
+def _relative(path: Path) -> Path:
+    """``path`` relative to the working directory when inside it (results name no machine paths)."""
+    try:
+        return path.resolve().relative_to(Path.cwd())
+    except ValueError:
+        return path
+
+
+def parse_args(argv: list[str] | None, description: str) -> argparse.Namespace:
+    """The main job's options, checked; ``checkpoint`` defaults to the shipped one."""
+    parser = argparse.ArgumentParser(prog="run", description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--novelty", choices=sorted(NOVELTIES), default=DEFAULT_NOVELTY, help=f"scenario (default {DEFAULT_NOVELTY})")
+    parser.add_argument("--setting", choices=sorted(SETTINGS), default="paper", help="adaptation setting of policy_node (default paper: eta 0.6)")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint directory (default: the shipped one for the novelty)")
+    parser.add_argument("--num-envs", type=int, default=DEFAULT_NUM_ENVS, help=f"env copies in env_node (default {DEFAULT_NUM_ENVS})")
+    parser.add_argument("--pre-steps", type=int, default=DEFAULT_PRE_STEPS, help=f"env steps before the injection (default {DEFAULT_PRE_STEPS})")
+    parser.add_argument("--adapt-steps", type=int, default=DEFAULT_ADAPT_STEPS, help=f"env steps of adaptation after it (default {DEFAULT_ADAPT_STEPS})")
+    parser.add_argument("--seed", type=int, default=0, help="env and policy seed")
+    parser.add_argument("--time-limit-s", type=float, default=DEFAULT_TIME_LIMIT_S, help=f"stop and summarise after this long (default {DEFAULT_TIME_LIMIT_S:.0f})")
+    parser.add_argument("--out", type=Path, default=Path("results/run"), help="results directory (default results/run)")
+    args = parser.parse_args(argv)
+    if args.num_envs < 1 or args.pre_steps < 0 or args.adapt_steps < 1:
+        parser.error("--num-envs and --adapt-steps must be >= 1, --pre-steps >= 0")
+    args.checkpoint = _relative(args.checkpoint if args.checkpoint is not None else shipped_checkpoint(args.novelty))
+    if not (args.checkpoint / META_FILE).is_file():
+        parser.error(f"no pretrained checkpoint in {args.checkpoint}: run scripts/pretrain --novelty {args.novelty} first")
+    args.out.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(args.out / "checkpoint", ignore_errors=True)
+    return args
