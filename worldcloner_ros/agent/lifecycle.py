@@ -24,13 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.buffers import RolloutBuffer
-from stable_baselines3.common.callbacks import BaseCallback
 
 from worldcloner_ros.agent.imagined_env import NoRuleChoice, StartState, WorldModelLike
-from worldcloner_ros.agent.policy import PPOConfig, make_ppo
+from worldcloner_ros.agent.policy import PPOConfig
+from worldcloner_ros.agent.ppo import ContinueCallback, load_ppo, make_ppo
 from worldcloner_ros.agent.vec_env import BatchEnvLike, BatchVecEnv, ImaginedVecEnv, MixedVecEnv, imagined_copies
 from worldcloner_ros.envs import BatchStep, Outcome
 from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline
@@ -114,13 +111,6 @@ class StartStatePool:
         return source[int(rng.integers(len(source)))]
 
 
-class _RolloutCallback(BaseCallback):
-    """SB3 needs a callback in collect_rollouts; this one only lets the rollout run."""
-
-    def _on_step(self) -> bool:
-        return True
-
-
 class WorldClonerAgent:
     """The agent of Algorithm 2 over any batch env (in-process fast env or ROS proxy)."""
 
@@ -136,20 +126,15 @@ class WorldClonerAgent:
         if policy_path is None:
             self.ppo = make_ppo(self.real, self.ppo_config, seed)
         else:
-            torch.set_num_threads(self.ppo_config.torch_threads)
-            self.ppo = PPO.load(policy_path, env=self.real, device="cpu")
-            self.ppo.set_random_seed(seed)
-        # SB3's own learn() setup (logger, episode buffer, first reset); then we drive the loop.
-        self.ppo._setup_learn(total_timesteps=0, callback=None, reset_num_timesteps=True)
-        self._callback = _RolloutCallback()
+            self.ppo = load_ppo(policy_path, self.real, self.ppo_config, seed)
+        self._callback = ContinueCallback()  # SB3's BaseCallback contract: called at every rollout step
         self._callback.init_callback(self.ppo)
-        self._real_buffer = self.ppo.rollout_buffer
+        self.ppo.reset_env()
         self._rng = np.random.default_rng(seed)
         self.pool = StartStatePool(self.adaptation.pool_capacity, self.adaptation.focus_prob)
         self.phase = Phase.PRETRAIN
         self.detector: NoveltyDetector | None = None
         self.mixed: MixedVecEnv | None = None
-        self._mixed_buffer: RolloutBuffer | None = None
         self.update_transitions = 0
         self.timeline = UpdateTimeline()
         self.detections: list[tuple[int, Any]] = []
@@ -215,9 +200,10 @@ class WorldClonerAgent:
 
     def iterate(self) -> None:
         """One rollout of ``n_steps`` per copy, then one PPO update if learning."""
-        env, buffer = self._rollout_target()
-        self.ppo.rollout_buffer = buffer
-        self.ppo.collect_rollouts(env, self._callback, buffer, self.ppo_config.n_steps)
+        if self._imagining and self.mixed is None:
+            self._add_imagined_copies()
+        buffer = self.ppo.rollout_buffer
+        self.ppo.collect_rollouts(self.ppo.env, self._callback, buffer, self.ppo_config.n_steps)
         if self.learning:
             self.ppo.train()
             self.update_transitions += buffer.buffer_size * buffer.n_envs
@@ -239,6 +225,8 @@ class WorldClonerAgent:
     def _on_real_transitions(self, step: BatchStep) -> None:
         """Every real batch step: learn rules, check for novelty, remember imagination starts."""
         learn = self._in_process and self.phase is not Phase.DEPLOY
+        if not (learn or self.detector is not None or self.phase is Phase.ADAPT):
+            return  # the PPO baseline, or a node that learns and detects: nothing to do per transition
         for i in range(len(step.actions)):
             outcome = Outcome(bool(step.terminated[i]), bool(step.goal_reached[i]))
             s, a, s2 = step.prior_states[i], int(step.actions[i]), step.next_states[i]
@@ -256,24 +244,17 @@ class WorldClonerAgent:
                 if self.phase is Phase.ADAPT and result.case is not UpdateCase.NO_CHANGE:
                     self.pool.add_focus(start)
 
-    def _rollout_target(self) -> tuple[Any, RolloutBuffer]:
-        """Real copies only, or (adapting with imagination) the real + imagined mix."""
-        imagine = self.phase is Phase.ADAPT and self.adaptation.mode is Mode.WORLDCLONER and len(self.pool) > 0
-        if not imagine:
-            return self.real, self._real_buffer
-        if self.mixed is None:
-            self._build_mixed()
-        return self.mixed, self._mixed_buffer
+    @property
+    def _imagining(self) -> bool:
+        """Adapting with imagination: the rollouts mix real and imagined copies from now on."""
+        return self.phase is Phase.ADAPT and self.adaptation.mode is Mode.WORLDCLONER and len(self.pool) > 0
 
-    def _build_mixed(self) -> None:
+    def _add_imagined_copies(self) -> None:
+        """Imagined copies join the real ones (which go on mid-episode) at mixing ratio eta."""
         n_imag = imagined_copies(self.real.num_envs, self.adaptation.eta)
         imagined = ImaginedVecEnv(self.rule_model, n_imag, self.pool.sample, self.adaptation.no_rule, seed=int(self._rng.integers(2**31)))
         self.mixed = MixedVecEnv(self.real, imagined)
-        self._mixed_buffer = RolloutBuffer(self.ppo_config.n_steps, self.real.observation_space, self.real.action_space,
-                                           device=self.ppo.device, gamma=self.ppo.gamma, gae_lambda=self.ppo.gae_lambda,
-                                           n_envs=self.mixed.num_envs)
-        self.ppo._last_obs = self.mixed.start(self.ppo._last_obs)
-        self.ppo._last_episode_starts = np.concatenate([self.ppo._last_episode_starts, np.ones(n_imag, dtype=bool)])
+        self.ppo.extend_env(self.mixed, imagined.reset())
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, directory: str | Path, meta: dict[str, Any] | None = None) -> Path:

@@ -1,9 +1,13 @@
-"""The actor-critic: SB3 PPO with the MiniGrid CNN and MiniGrid-suggested hyperparameters.
+"""The actor-critic: the MiniGrid CNN with actor and critic heads, and the MiniGrid-suggested
+PPO hyperparameters.
 
-Architecture (torch-ac / rl-starter-files, DESIGN.md section 4): conv 2x2 16 -> maxpool 2x2
--> conv 2x2 32 -> conv 2x2 64 -> 64-d embedding, then actor and critic heads of one 64-unit
-tanh layer each. Observations are MiniGrid's raw (7, 7, 3) integer encoding, fed unscaled
-(the observation space bounds it by the largest code, so SB3 does not treat it as an image).
+Architecture (torch-ac / rl-starter-files): conv 2x2 16 -> maxpool 2x2 -> conv 2x2 32 -> conv
+2x2 64 -> 64-d embedding, then actor and critic heads of one 64-unit tanh layer each.
+Observations are MiniGrid's raw (7, 7, 3) integer encoding, fed unscaled (the observation
+space bounds it by the largest code, so SB3 does not treat it as an image).
+
+:class:`PolicySnapshot` is the same forward pass in numpy for rollouts, where the policy runs
+once per env step on a handful of observations and torch's per-operator cost dominates.
 """
 
 from __future__ import annotations
@@ -14,10 +18,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
+from torch.nn import functional as F
 
 from worldcloner_ros.envs import NUM_ACTIONS
 
@@ -57,7 +61,11 @@ class MiniGridCNN(BaseFeaturesExtractor):
             raise ValueError(f"MiniGridCNN expects a {VIEW_SIZE}x{VIEW_SIZE} view; got {observation_space.shape} giving {out.shape[1]} features")
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        return self.net(observations.permute(0, 3, 1, 2))
+        conv1, _, pool, conv2, _, conv3, _, _ = self.net
+        hidden = torch.relu(conv2(pool(torch.relu(conv1(observations.permute(0, 3, 1, 2))))))
+        # The last conv sees exactly its 2x2 kernel: a linear layer over the flattened window is
+        # the same function, ~20% cheaper per update minibatch than a conv call on CPU.
+        return torch.relu(F.linear(hidden.flatten(1), conv3.weight.flatten(1), conv3.bias))
 
 
 @dataclass
@@ -94,9 +102,62 @@ def policy_kwargs() -> dict[str, Any]:
     }
 
 
-def make_ppo(env: VecEnv, config: PPOConfig, seed: int | None = None) -> PPO:
-    """A fresh PPO on ``env`` (whose num_envs must equal ``config.num_envs``)."""
-    if env.num_envs != config.num_envs:
-        raise ValueError(f"PPO config expects {config.num_envs} env copies, the env has {env.num_envs}")
-    torch.set_num_threads(config.torch_threads)
-    return PPO("MlpPolicy", env, policy_kwargs=policy_kwargs(), seed=seed, device="cpu", verbose=0, **config.ppo_kwargs())
+def _conv2x2(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """A 2x2 valid convolution on channels-last ``x`` (N, H, W, C) -> (N, H-1, W-1, out).
+
+    Every cell is multiplied by all four kernel taps in one matmul; the output sums the four
+    shifted products (cheaper in numpy than gathering 2x2 patches first).
+    """
+    n, h, w, c = x.shape
+    out = weight.shape[0]
+    taps = weight.transpose(1, 2, 3, 0).reshape(c, 4 * out)  # (in, (dy, dx, out))
+    y = (x.reshape(n * h * w, c) @ taps).reshape(n, h, w, 4, out)
+    return y[:, :-1, :-1, 0] + y[:, :-1, 1:, 1] + y[:, 1:, :-1, 2] + y[:, 1:, 1:, 3] + bias
+
+
+class PolicySnapshot:
+    """The actor-critic's forward pass in numpy, on a copy of the policy's parameters.
+
+    Same function as ``policy.get_distribution``/``predict_values`` (test_ppo checks them equal
+    to float rounding), without autograd or torch's per-operator dispatch, which on a batch of
+    16-27 observations cost about 8x the arithmetic (scripts/bench_agent). Take a new snapshot
+    whenever the parameters change (the PPO update).
+    """
+
+    def __init__(self, policy: ActorCriticPolicy) -> None:
+        extractor = policy.features_extractor
+        pi, vf = policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net
+        if not (isinstance(extractor, MiniGridCNN) and policy.share_features_extractor
+                and _is_tanh_layer(pi) and _is_tanh_layer(vf)):
+            raise ValueError("PolicySnapshot needs the policy of policy_kwargs(): a shared MiniGridCNN and one linear+tanh layer per head")
+        with torch.no_grad():
+            conv1, _, _, conv2, _, conv3, _, _ = extractor.net
+            self._conv1 = (_numpy(conv1.weight), _numpy(conv1.bias))
+            self._conv2 = (_numpy(conv2.weight), _numpy(conv2.bias))
+            # (out, in, dy, dx) -> rows matching a channels-last (dy, dx, in) flattening.
+            self._conv3 = (_numpy(conv3.weight.permute(0, 2, 3, 1).flatten(1).T), _numpy(conv3.bias))
+            self._pi = (_numpy(pi[0].weight.T), _numpy(pi[0].bias))
+            self._vf = (_numpy(vf[0].weight.T), _numpy(vf[0].bias))
+            self._action = (_numpy(policy.action_net.weight.T), _numpy(policy.action_net.bias))
+            self._value = (_numpy(policy.value_net.weight.T), _numpy(policy.value_net.bias))
+
+    def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Log-probabilities of every action (N, NUM_ACTIONS) and state values (N,)."""
+        x = np.asarray(obs, dtype=np.float32)
+        h = np.maximum(_conv2x2(x, *self._conv1), 0.0)
+        h = np.maximum(np.maximum(h[:, 0::2, 0::2], h[:, 0::2, 1::2]), np.maximum(h[:, 1::2, 0::2], h[:, 1::2, 1::2]))
+        h = np.maximum(_conv2x2(h, *self._conv2), 0.0)
+        features = np.maximum(h.reshape(len(h), -1) @ self._conv3[0] + self._conv3[1], 0.0)
+        logits = np.tanh(features @ self._pi[0] + self._pi[1]) @ self._action[0] + self._action[1]
+        values = np.tanh(features @ self._vf[0] + self._vf[1]) @ self._value[0] + self._value[1]
+        shifted = logits - logits.max(axis=1, keepdims=True)
+        log_probs = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+        return log_probs, values[:, 0]
+
+
+def _is_tanh_layer(net: nn.Module) -> bool:
+    return isinstance(net, nn.Sequential) and len(net) == 2 and isinstance(net[0], nn.Linear) and isinstance(net[1], nn.Tanh)
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy().astype(np.float32, copy=True)

@@ -201,10 +201,6 @@ class MixedVecEnv(_FixedVecEnv):
     def reset(self) -> VecEnvObs:
         return np.concatenate([self.real.reset(), self.imagined.reset()])
 
-    def start(self, real_obs: np.ndarray) -> np.ndarray:
-        """Joint first observation when the real copies are mid-episode (only imagination resets)."""
-        return np.concatenate([real_obs, self.imagined.reset()])
-
     def step_async(self, actions: np.ndarray) -> None:
         actions = np.asarray(actions)
         self.real.step_async(actions[: self._n_real])
