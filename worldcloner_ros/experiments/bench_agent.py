@@ -39,7 +39,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from worldcloner_ros.agent import AdaptationConfig, Mode, Phase, PPOConfig, WorldClonerAgent
 from worldcloner_ros.agent.policy import observation_space, policy_kwargs
 from worldcloner_ros.envs import NovGridBatch
-from worldcloner_ros.experiments.settings import env_id, provenance, setting, shipped_checkpoint
+from worldcloner_ros.experiments.provenance import provenance
+from worldcloner_ros.experiments.settings import env_id, setting, shipped_checkpoint
 
 REFERENCE_ENV = "MiniGrid-DoorKey-8x8-v0"
 NOVELTY = "DoorKeyChange"
