@@ -34,7 +34,7 @@ from worldcloner_ros.envs.novgrid import (
     register_envs,
 )
 from worldcloner_ros.envs.renderer import ViewRenderer, render_observation
-from worldcloner_ros.envs.symbolic import derive_features, extract_layout, extract_state, minigrid_reward
+from worldcloner_ros.envs.symbolic import derive_features, derive_features_batch, extract_layout, extract_state, minigrid_reward
 
 register_envs()
 
@@ -64,6 +64,7 @@ __all__ = [
     "StateIndex",
     "ViewRenderer",
     "derive_features",
+    "derive_features_batch",
     "doorkey_schema",
     "extract_layout",
     "extract_state",

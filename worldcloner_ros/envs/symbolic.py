@@ -2,7 +2,8 @@
 
 ``extract_state`` reads a live MiniGrid env into a state vector, ``extract_layout`` reads the
 episode's static context, and ``derive_features`` recomputes the front-cell features of any
-state (real or imagined) from its base features and the layout.
+state (real or imagined) from its base features and the layout; ``derive_features_batch``
+does the same for many states of one layout in numpy (the planner's graph expansion).
 """
 
 from __future__ import annotations
@@ -146,4 +147,35 @@ def derive_features(state: np.ndarray, layout: Layout) -> np.ndarray:
     d = values[index.agent_dir]
     fx, fy = values[index.agent_x] + DIR_DX[d], values[index.agent_y] + DIR_DY[d]
     _set_front(out, index, cell_at(values, layout, index, fx, fy))
+    return out
+
+
+def derive_features_batch(states: np.ndarray, layout: Layout) -> np.ndarray:
+    """``derive_features`` for (N, F) states of one layout, vectorised (same cell rules as
+    :func:`cell_at`: slot objects over the static grid, doors before keys, walls outside)."""
+    out = np.array(states, dtype=STATE_DTYPE, copy=True)
+    schema = layout.schema
+    if out.ndim != 2 or out.shape[1] != len(schema):
+        raise ValueError(f"states have shape {out.shape}, expected (N, {len(schema)}) for schema {schema.name!r}")
+    index = schema.state_index
+    if index.front_type is None:
+        return out
+    d = out[:, index.agent_dir]
+    fx = out[:, index.agent_x] + np.asarray(DIR_DX, dtype=STATE_DTYPE)[d]
+    fy = out[:, index.agent_y] + np.asarray(DIR_DY, dtype=STATE_DTYPE)[d]
+    inside = (fx >= 0) & (fx < layout.width) & (fy >= 0) & (fy < layout.height)
+    cells = np.empty((len(out), 3), dtype=STATE_DTYPE)
+    cells[:] = WALL_CELL
+    cells[inside] = layout.static[fx[inside], fy[inside]]
+    carrying = out[:, index.carrying] if index.carrying is not None else np.full(len(out), CARRY_NOTHING)
+    for key in reversed(index.keys):  # cell_at's first match wins: paint in reverse order
+        here = (out[:, key.x] == fx) & (out[:, key.y] == fy) & (carrying != key.carry_code)
+        cells[here] = (KEY, COLOR_TO_IDX[key.slot.color], 0)
+    for door in reversed(index.doors):
+        here = (out[:, door.x] == fx) & (out[:, door.y] == fy)
+        cells[here, 0], cells[here, 1], cells[here, 2] = DOOR, COLOR_TO_IDX[door.slot.color], out[here, door.state]
+    obj = cells[:, 0]
+    out[:, index.front_type] = obj
+    out[:, index.front_color] = np.where((obj == EMPTY) | (obj == UNSEEN), 0, cells[:, 1] + 1)
+    out[:, index.front_state] = np.where(obj == DOOR, cells[:, 2] + 1, 0)
     return out

@@ -82,13 +82,18 @@ class Prediction:
 
 @dataclass(frozen=True)
 class BatchPrediction:
-    """``predict_batch`` result; rows with ``covered`` False copy the input state."""
+    """``predict_batch`` result; rows with ``covered`` False copy the input state.
+
+    ``prior`` marks rows whose AABI carries the pre-novelty mark (learned before the current
+    novelty epoch, see :meth:`RuleModel.forget_evidence`): a planner doubts those.
+    """
 
     next_states: np.ndarray
     terminated: np.ndarray
     goal_reached: np.ndarray
     covered: np.ndarray
     rule_ids: np.ndarray
+    prior: np.ndarray
 
 
 class FrozenModelError(RuntimeError):
@@ -230,6 +235,7 @@ class _Compiled:
     offsets: np.ndarray  # (F,) row offset of each feature's values in a table
     tables: list[np.ndarray | None]  # per action: (sum of domain sizes, W) uint64
     box_rules: list[np.ndarray | None]  # per action: (B,) index into the rule arrays
+    box_prior: list[np.ndarray | None]  # per action: (B,) the AABI's pre-novelty mark
     deltas: np.ndarray  # (R, F)
     sets: np.ndarray  # (R, F)
     terminated: np.ndarray  # (R,)
@@ -347,6 +353,7 @@ class RuleModel:
         next_states = states.copy()
         covered = np.zeros(count, dtype=bool)
         rule_rows = np.zeros(count, dtype=np.intp)
+        prior = np.zeros(count, dtype=bool)
         codes = np.ascontiguousarray((states - self._lows + compiled.offsets).T.astype(np.intp))
         groups = np.unique(actions)
         for action in groups:
@@ -361,6 +368,7 @@ class RuleModel:
             box, hit = _first_set_bit(words)
             covered[rows] = hit
             rule_rows[rows[hit]] = compiled.box_rules[action][box[hit]]
+            prior[rows[hit]] = compiled.box_prior[action][box[hit]]
         rows = np.flatnonzero(covered)
         r = rule_rows[rows]
         sets = compiled.sets[r]
@@ -372,7 +380,7 @@ class RuleModel:
         goal[rows] = compiled.goal_reached[r]
         rule_ids = np.full(count, -1, dtype=np.int64)
         rule_ids[rows] = compiled.rule_ids[r]
-        return BatchPrediction(next_states, terminated, goal, covered, rule_ids)
+        return BatchPrediction(next_states, terminated, goal, covered, rule_ids, prior)
 
     # -- Algorithm 1 ---------------------------------------------------------------------------
 
@@ -643,11 +651,13 @@ class RuleModel:
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
         tables: list[np.ndarray | None] = []
         box_rules: list[np.ndarray | None] = []
+        box_prior: list[np.ndarray | None] = []
         for index in self._index:
             boxes = index.boxes()
             if not boxes:
                 tables.append(None)
                 box_rules.append(None)
+                box_prior.append(None)
                 continue
             masks = masks_array([box.interval for box in boxes], n)
             allowed = np.concatenate([((masks[:, f : f + 1] >> np.arange(size)) & 1).astype(bool) for f, size in enumerate(self.space.sizes)], axis=1)
@@ -656,8 +666,9 @@ class RuleModel:
             packed[: -(-len(boxes) // 8)] = np.packbits(allowed, axis=0, bitorder="little")
             tables.append(np.ascontiguousarray(packed.T).view("<u8"))
             box_rules.append(np.array([position[box.rule.id] for box in boxes], dtype=np.intp))
+            box_prior.append(np.array([box.prior for box in boxes], dtype=bool))
         compiled = _Compiled(
-            self.version, offsets, tables, box_rules, deltas, sets,
+            self.version, offsets, tables, box_rules, box_prior, deltas, sets,
             np.array([r.effect.terminated for r in rules], dtype=bool),
             np.array([r.effect.goal_reached for r in rules], dtype=bool),
             np.array([r.id for r in rules], dtype=np.int64),
