@@ -16,16 +16,13 @@ from __future__ import annotations
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
-from minigrid.core.constants import OBJECT_TO_IDX
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from worldcloner_ros.agent.imagined_env import NoRuleChoice, StartSampler, StartState, imagined_step
 from worldcloner_ros.agent.policy import action_space, observation_space
-from worldcloner_ros.envs import BatchStep, Outcome, derive_features, render_observation, stack_states
+from worldcloner_ros.envs import BatchStep, Outcome, derive_features, render_observation, stack_states, stood_on_lava
 from worldcloner_ros.metrics import EpisodeLog
-
-LAVA = OBJECT_TO_IDX["lava"]
 
 
 class BatchEnvLike(Protocol):
@@ -101,9 +98,7 @@ class BatchVecEnv(_FixedVecEnv):
 
     def _log_episodes(self, step: BatchStep, dones: np.ndarray) -> None:
         """Log finished episodes; "shortcut" = the episode stood on lava at least once."""
-        x, y = self.batch.schema.index("agent_x"), self.batch.schema.index("agent_y")
-        for i, layout in enumerate(step.prior_layouts):
-            self._touched_lava[i] |= layout.static[step.next_states[i, x], step.next_states[i, y], 0] == LAVA
+        self._touched_lava |= stood_on_lava(step, self.batch.schema)
         for i in np.flatnonzero(dones):
             self.episodes.add(self.real_steps, float(step.episode_returns[i]), int(step.episode_lengths[i]), bool(self._touched_lava[i]))
             self._touched_lava[i] = False

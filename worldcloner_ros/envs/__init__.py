@@ -16,7 +16,7 @@ from worldcloner_ros.envs.features import (
     navigation_schema,
     stack_states,
 )
-from worldcloner_ros.envs.fast import BatchStep, FastCopy, NovGridBatch
+from worldcloner_ros.envs.fast import BatchStep, FastCopy, NovGridBatch, stood_on_lava
 from worldcloner_ros.envs.novgrid import (
     ACTION_NAMES,
     ENV_IDS,
@@ -74,4 +74,5 @@ __all__ = [
     "register_envs",
     "render_observation",
     "stack_states",
+    "stood_on_lava",
 ]

@@ -214,6 +214,15 @@ class BatchStep:
         return self.terminated | self.truncated
 
 
+def stood_on_lava(step: BatchStep, schema: FeatureSchema) -> np.ndarray:
+    """(N,) bool: the copy's agent stands on a lava cell after the step (LavaProof's shortcut use).
+
+    Reads only ``next_states`` and ``prior_layouts``, so any BatchStep-shaped step will do.
+    """
+    x, y = schema.index("agent_x"), schema.index("agent_y")
+    return np.array([layout.static[state[x], state[y], 0] == LAVA for state, layout in zip(step.next_states, step.prior_layouts)], dtype=bool)
+
+
 class NovGridBatch(NoveltySwitched):
     """N copies of a NovGrid env in lockstep with one global novelty switch and auto-reset."""
 

@@ -32,8 +32,9 @@ NUM_ENVS = 16
 DEFAULT_PRE_STEPS = 20_480
 DEFAULT_POST_STEPS = 200_000
 RANDOM_EPISODES = 200
-#: Table 1 rows in the paper's order; our settings map onto the paper's method names.
-ROWS: tuple[tuple[str, str], ...] = (("ppo", "PPO"), ("paper", "WorldCloner"), ("best", "WorldCloner"))
+#: Table 1 rows in the paper's order; our settings map onto the paper's method names
+#: (``dreamer``: SheepRL's DreamerV3 or V2, ``scripts/reproduce_dreamer``, beside the paper's DreamerV2).
+ROWS: tuple[tuple[str, str], ...] = (("ppo", "PPO"), ("dreamer", "DreamerV2"), ("paper", "WorldCloner"), ("best", "WorldCloner"))
 METRIC_KEYS = ("adaptive_efficiency", "adaptive_efficiency_paper_asymptote", "gap_normalised_efficiency",
                "gap_normalised_efficiency_paper_asymptote", "update_efficiency_paper_asymptote", "pre_novelty", "asymptotic", "asymptotic_vs_random",
                "update_efficiency", "gap_normalised_update_efficiency", "detection_delay", "false_detections",
@@ -188,6 +189,7 @@ def summarise(runs_dir: Path, random_returns: dict[str, float]) -> dict[str, Any
             "post_steps": [r["spec"]["post_steps"] for r in records],
             "adaptation": records[0]["adaptation"],
             "realised_eta": records[0]["realised_eta"],
+            "notes": [f"seed {r['spec']['seed']}: {r['note']}" for r in records if r.get("note")],
             **{k: _mean_sd([row[k] for row in rows]) for k in METRIC_KEYS},
         }
     return table
@@ -236,7 +238,13 @@ def markdown(table: dict[str, Any]) -> str:
             _fmt(row["shortcut_fraction_final"], 2), str(len(row["seeds"])),
             f"{max(row['post_steps']):.1E}", f"{_fmt(row['steps_per_second'], 0)} |",
         ]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + _notes(table)
+
+
+def _notes(table: dict[str, Any]) -> str:
+    """What a row's runs say about themselves (a Dreamer run: model size, train ratio, caps)."""
+    notes = [f"- {novelty} {name}, {note}" for novelty, name, _, row, _ in _rows(table) for note in row.get("notes", [])]
+    return "\n" + "\n".join(notes) + "\n" if notes else ""
 
 
 def compact_markdown(table: dict[str, Any]) -> str:
@@ -256,4 +264,4 @@ def compact_markdown(table: dict[str, Any]) -> str:
             f"{_fmt(row['pre_novelty'], 3)} / {_paper(paper['pre_novelty'], 3)}",
             _fmt(row["detection_delay"]), f"{len(row['seeds'])} |",
         ]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + _notes(table)
