@@ -133,3 +133,13 @@ def test_extend_env_needs_matching_copy_counts():
     ppo = make_ppo(venv, PPOConfig(num_envs=2), seed=0)
     with pytest.raises(ValueError, match="2 current \\+ 1 new"):
         ppo.extend_env(BatchVecEnv(NovGridBatch(ENV, 4, seed=0)), random_obs(1))
+
+
+def test_a_loaded_policy_trains_with_the_config_not_the_saved_schedule_end(tmp_path):
+    venv = BatchVecEnv(NovGridBatch(ENV, SMALL.num_envs, seed=0))
+    ppo = make_ppo(venv, SMALL, seed=0)
+    ppo.ent_coef = 0.0
+    ppo.set_learning_rate(1e-5)  # where a fine-tuning schedule ends
+    ppo.save(tmp_path / "policy.zip")
+    loaded = load_ppo(tmp_path / "policy.zip", venv, SMALL, seed=0)
+    assert loaded.ent_coef == SMALL.ent_coef and loaded.lr_schedule(1.0) == pytest.approx(SMALL.learning_rate)

@@ -36,6 +36,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import VecEnv
 
 from worldcloner_ros.agent.policy import PPOConfig, PolicySnapshot, policy_kwargs
@@ -144,6 +145,11 @@ class WorldClonerPPO(PPO):
             rewards[cut] += self.gamma * snapshot(np.stack([infos[i]["terminal_observation"] for i in cut]))[1]
 
     # ------------------------------------------------------------------ update
+    def set_learning_rate(self, learning_rate: float) -> None:
+        """Update with ``learning_rate`` from the next update on (a schedule driven by the caller)."""
+        self.learning_rate = learning_rate
+        self.lr_schedule = ConstantSchedule(learning_rate)
+
     def train(self) -> None:
         """SB3's PPO update on the current rollout buffer."""
         with _unchecked_distributions():
@@ -159,8 +165,12 @@ def make_ppo(env: VecEnv, config: PPOConfig, seed: int | None = None) -> WorldCl
 
 
 def load_ppo(path: str | Path, env: VecEnv, config: PPOConfig, seed: int | None = None) -> WorldClonerPPO:
-    """A saved policy (any SB3 PPO zip with our network, e.g. the shipped checkpoints) on ``env``."""
+    """A saved policy (any SB3 PPO zip with our network, e.g. the shipped checkpoints) on ``env``.
+
+    It trains with ``config``'s hyperparameters, not with the ones saved in the zip (a
+    fine-tuned checkpoint saves the end of its annealing schedule).
+    """
     torch.set_num_threads(config.torch_threads)
-    ppo = WorldClonerPPO.load(path, env=env, device="cpu")
+    ppo = WorldClonerPPO.load(path, env=env, device="cpu", **config.ppo_kwargs())
     ppo.set_random_seed(seed)
     return ppo

@@ -4,6 +4,13 @@ Algorithm 2's first phase: PPO learns on the real env copies while the rule mode
 from the same transitions, until the mean return of the last ``window`` episodes reaches the
 env's target (or the step budget runs out). The checkpoint goes to
 ``worldcloner_ros/checkpoints/<novelty>/`` by default so demos and experiments start from it.
+
+:func:`finetune` continues a pretrained checkpoint with the learning rate and the entropy
+bonus annealed linearly (:class:`Anneal`): a converged PPO policy still samples its
+exploration noise in deployment, and Table 1's pre-novelty performance is that of the
+sampling policy. The checkpoint keeps the standard PPO hyperparameters for everything after
+it (``load_ppo`` trains with ``PPOConfig``, not with the schedule's end), so every Table 1
+row still starts from the same checkpoint with the same PPO.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +30,7 @@ from worldcloner_ros.agent.lifecycle import META_FILE
 from worldcloner_ros.envs import NovGridBatch
 from worldcloner_ros.experiments.provenance import provenance
 from worldcloner_ros.experiments.settings import NOVELTIES, PRETRAIN_TARGETS, PRETRAIN_WINDOW, env_id, shipped_checkpoint
+from worldcloner_ros.experiments.table1 import RunSpec, pre_novelty_return
 
 DEFAULT_MAX_STEPS = 3_000_000
 DEFAULT_SAVE_EVERY = 200_000
@@ -78,6 +87,75 @@ def pretrain(novelty: str, out_dir: Path, seed: int = 0, max_steps: int = DEFAUL
     return result
 
 
+@dataclass(frozen=True)
+class Anneal:
+    """Learning rate and entropy bonus from ``PPOConfig``'s down to these, linearly over ``steps``."""
+
+    steps: int
+    final_learning_rate: float
+    final_ent_coef: float
+
+    def at(self, done: int, config: PPOConfig) -> tuple[float, float]:
+        """(learning rate, entropy coefficient) after ``done`` fine-tuning steps."""
+        f = min(1.0, done / self.steps)
+        return (config.learning_rate + f * (self.final_learning_rate - config.learning_rate),
+                config.ent_coef + f * (self.final_ent_coef - config.ent_coef))
+
+
+def finetune(novelty: str, directory: Path, anneal: Anneal, seed: int = 0, window: int = PRETRAIN_WINDOW,
+             eval_seeds: tuple[int, ...] = (0, 1, 2), progress: bool = True, save_every: int = DEFAULT_SAVE_EVERY) -> dict[str, Any]:
+    """Continue the checkpoint in ``directory`` under ``anneal``, in place; resumable.
+
+    The summary (in meta.json beside the original pretraining one) has the training return of
+    the last ``window`` episodes and Table 1's pre-novelty performance of the result on
+    ``eval_seeds`` (frozen, as the paper/best rows deploy it; learning, as the ppo row does).
+    """
+    meta_path = directory / META_FILE
+    meta = json.loads(meta_path.read_text())
+    previous = meta.get("finetune")
+    resumed = previous is not None and previous["anneal"] == asdict(anneal)
+    done_before = previous["real_steps"] if resumed else 0
+    if done_before < anneal.steps:
+        _anneal(novelty, directory, meta, anneal, done_before, seed, window, progress, save_every)
+        meta = json.loads(meta_path.read_text())
+    result = meta["finetune"]
+    if "deployed_pre_novelty" not in result:
+        result["deployed_pre_novelty"] = {
+            name: {str(s): pre_novelty_return(RunSpec(novelty, name, s), directory) for s in eval_seeds} for name in ("paper", "ppo")}
+        meta_path.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return result
+
+
+def _anneal(novelty: str, directory: Path, meta: dict[str, Any], anneal: Anneal, done_before: int, seed: int, window: int,
+            progress: bool, save_every: int) -> None:
+    """The fine-tuning loop of :func:`finetune`, from ``done_before`` steps on, saving as it goes."""
+    config = PPOConfig(**meta["ppo_config"])
+    run_seed = seed + done_before  # a resumed run does not replay the same env stream
+    agent = WorldClonerAgent.load(directory, NovGridBatch(env_id(novelty), config.num_envs, seed=run_seed), seed=run_seed)
+    start = time.perf_counter()
+    bar = tqdm(total=anneal.steps, initial=done_before, unit="step", unit_scale=True, desc=f"finetune {novelty}", disable=not progress)
+
+    def save() -> None:
+        seconds = time.perf_counter() - start
+        summary = {"anneal": asdict(anneal), "seed": seed, "real_steps": done_before + agent.real_steps,
+                   "final_return": recent_return(agent, window), "window": window, "rules": len(agent.rule_model),
+                   "seconds": round(seconds, 1), "steps_per_second": round(agent.real_steps / seconds, 1), **provenance()}
+        agent.save(directory, meta={"pretrain": meta["pretrain"], "finetune": summary})
+
+    next_save = save_every
+    while done_before + agent.real_steps < anneal.steps:
+        learning_rate, agent.ppo.ent_coef = anneal.at(done_before + agent.real_steps, config)
+        agent.ppo.set_learning_rate(learning_rate)
+        agent.iterate()
+        bar.update(config.num_envs * config.n_steps)
+        bar.set_postfix(ret=f"{recent_return(agent, window):.3f}", lr=f"{learning_rate:.1e}", ent=f"{agent.ppo.ent_coef:.4f}")
+        if agent.real_steps >= next_save:
+            save()
+            next_save += save_every
+    bar.close()
+    save()
+
+
 def _previous_summary(out_dir: Path) -> dict[str, Any] | None:
     meta = out_dir / META_FILE
     return json.loads(meta.read_text()).get("pretrain") if meta.is_file() else None
@@ -91,9 +169,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--target", type=float, default=None, help="stop when the recent mean return reaches this (default: per env, see experiments/settings.py)")
     parser.add_argument("--window", type=int, default=PRETRAIN_WINDOW, help="episodes in the convergence mean (default %(default)s)")
     parser.add_argument("--out", type=Path, default=None, help="checkpoint directory (default: the shipped worldcloner_ros/checkpoints/<novelty>); with several envs, <out>/<novelty>")
+    parser.add_argument("--finetune-steps", type=int, default=None, help="instead of pretraining, continue the checkpoint in place for this many real steps with learning rate and entropy annealed (resumable)")
+    parser.add_argument("--final-lr", type=float, default=1e-4, help="learning rate at the end of --finetune-steps (default %(default)s)")
+    parser.add_argument("--final-ent-coef", type=float, default=0.0, help="entropy coefficient at the end of --finetune-steps (default %(default)s)")
     args = parser.parse_args(argv)
     for novelty in args.novelty:
         out = shipped_checkpoint(novelty) if args.out is None else (args.out / novelty if len(args.novelty) > 1 else args.out)
+        if args.finetune_steps is not None:
+            result = finetune(novelty, out, Anneal(args.finetune_steps, args.final_lr, args.final_ent_coef), args.seed, args.window)
+            print(f"[finetune] {novelty}: {result['real_steps']} real steps, training return {result['final_return']:.3f}; "
+                  f"Table 1 pre-novelty {json.dumps(result['deployed_pre_novelty'])} -> {out}")
+            continue
         summary = pretrain(novelty, out, args.seed, args.max_steps, args.target, args.window)
         print(f"[pretrain] {novelty}: {summary['real_steps']} real steps, return {summary['final_return']:.3f} "
               f"(target {summary['target']}, converged={summary['converged']}), {summary['rules']} rules, "

@@ -26,7 +26,7 @@ from worldcloner_ros.envs import NovGridBatch
 from worldcloner_ros.experiments.provenance import provenance
 from worldcloner_ros.experiments.settings import PAPER_TABLE1, env_id, setting, shipped_checkpoint
 from worldcloner_ros.metrics import (EpisodeLog, UpdateTimeline, adaptive_efficiency, compute_metrics, gap_normalised_efficiency,
-                                     update_efficiency)
+                                     pre_novelty_performance, update_efficiency)
 
 NUM_ENVS = 16
 DEFAULT_PRE_STEPS = 20_480
@@ -67,11 +67,24 @@ def random_policy_return(novelty: str, seed: int = 0, episodes: int = RANDOM_EPI
     return float(np.mean(returns[:episodes]))
 
 
-def run_one(spec: RunSpec, checkpoint: Path, progress: bool = True) -> dict[str, Any]:
-    """One run of the deploy -> inject -> adapt protocol; returns its JSON record."""
+def deployed(spec: RunSpec, checkpoint: Path) -> tuple[NovGridBatch, WorldClonerAgent]:
+    """The run's env copies and the checkpoint's agent on them, deployed (the protocol's start)."""
     batch = NovGridBatch(env_id(spec.novelty), NUM_ENVS, seed=spec.seed)
     agent = WorldClonerAgent.load(checkpoint, batch, setting(spec.setting), seed=spec.seed)
     agent.deploy()
+    return batch, agent
+
+
+def pre_novelty_return(spec: RunSpec, checkpoint: Path) -> float:
+    """Table 1's pre-novelty performance of ``checkpoint``: the deployed window alone."""
+    _, agent = deployed(spec, checkpoint)
+    agent.run(spec.pre_steps)
+    return pre_novelty_performance(agent.episodes)
+
+
+def run_one(spec: RunSpec, checkpoint: Path, progress: bool = True) -> dict[str, Any]:
+    """One run of the deploy -> inject -> adapt protocol; returns its JSON record."""
+    batch, agent = deployed(spec, checkpoint)
     start = time.perf_counter()
     bar = tqdm(total=spec.pre_steps + spec.post_steps, unit="step", unit_scale=True, disable=not progress,
                desc=f"{spec.novelty}/{spec.setting}/seed{spec.seed}")
