@@ -8,6 +8,8 @@ hyperparameters, ``PPOConfig()``, and the same network, ``policy_kwargs()``):
 * ``ours``: ``WorldClonerAgent`` (``WorldClonerPPO``) on ``NovGridBatch`` DoorKeyChange (the
   same 8x8 DoorKey before its novelty) through ``BatchVecEnv``, 16 copies, PPO baseline mode
   (no rule model, as the reference has none);
+* ``ours, rollouts only``: the same deployed (no update, no rule model), so the update's
+  share of ``ours`` shows;
 * ``paper`` and ``best``: the shipped DoorKeyChange agent adapting after the novelty was
   injected and detected: rule learning, imagined copies at the setting's eta, PPO updates on
   the mixed buffer; steps/s counts real steps only (imagined ones are reported beside).
@@ -104,6 +106,15 @@ def ours_path(config: PPOConfig, seed: int) -> TimedPath:
     return TimedPath("ours", lambda n: [agent.iterate() for _ in range(n)], lambda: agent.real_steps)
 
 
+def rollout_only_path(config: PPOConfig, seed: int) -> TimedPath:
+    """Ours without updates (deployed, as policy_node deploys): rollouts alone, so the update's share shows."""
+    agent = WorldClonerAgent(NovGridBatch(env_id(NOVELTY), config.num_envs, seed=seed), ppo_config=config,
+                             adaptation=AdaptationConfig(in_process_world_model=False), seed=seed)
+    agent.deploy()
+    agent.iterate()
+    return TimedPath("ours, rollouts only", lambda n: [agent.iterate() for _ in range(n)], lambda: agent.real_steps)
+
+
 def adapting_path(name: str, config: PPOConfig, seed: int) -> TimedPath:
     """The shipped agent with setting ``name``, adapting with imagination after detection."""
     batch = NovGridBatch(env_id(NOVELTY), config.num_envs, seed=seed)
@@ -124,7 +135,8 @@ def run(rollouts: int, repeats: int, seed: int, settings: Sequence[str] = ("pape
     """Every path ``repeats`` times, alternating, ``rollouts`` rollouts per round."""
     config = PPOConfig()
     torch.set_num_threads(config.torch_threads)
-    paths = [reference_path(config, seed), ours_path(config, seed)] + [adapting_path(s, config, seed) for s in settings]
+    paths = [reference_path(config, seed), ours_path(config, seed), rollout_only_path(config, seed)]
+    paths += [adapting_path(s, config, seed) for s in settings]
     rounds: dict[str, list[Timing]] = {p.name: [] for p in paths}
     for _ in range(repeats):
         for p in paths:
@@ -154,9 +166,9 @@ def format_report(record: dict[str, object]) -> str:
     rows = record["rows"]
     lines = [f"PPO training, updates included: {record['config']['num_envs']} copies x {record['config']['n_steps']} steps per rollout, "
              f"{record['rollouts_per_round']} rollouts per round, best round kept; one torch thread",
-             f"{'path':<10} {'real steps/s':>13} {'x ref':>6} {'steps/CPU-s':>12} {'x ref':>6} {'imagined/s':>11}"]
+             f"{'path':<20} {'real steps/s':>13} {'x ref':>6} {'steps/CPU-s':>12} {'x ref':>6} {'imagined/s':>11}"]
     for name, row in rows.items():
-        lines.append(f"{name:<10} {row['steps_per_s']:>13,.0f} {row['ratio']:>6.2f} {row['steps_per_cpu_s']:>12,.0f} "
+        lines.append(f"{name:<20} {row['steps_per_s']:>13,.0f} {row['ratio']:>6.2f} {row['steps_per_cpu_s']:>12,.0f} "
                      f"{row['cpu_ratio']:>6.2f} {row['imagined_steps_per_s']:>11,.0f}")
     lines.append(f"ours / reference: {rows['ours']['ratio']:.2f}x wall, {rows['ours']['cpu_ratio']:.2f}x CPU (target {record['target_ratio']}x)")
     return "\n".join(lines)
