@@ -64,7 +64,7 @@ class MiniGridCNN(BaseFeaturesExtractor):
         conv1, _, pool, conv2, _, conv3, _, _ = self.net
         hidden = torch.relu(conv2(pool(torch.relu(conv1(observations.permute(0, 3, 1, 2))))))
         # The last conv sees exactly its 2x2 kernel: a linear layer over the flattened window is
-        # the same function, ~20% cheaper per update minibatch than a conv call on CPU.
+        # the same function, and cheaper on CPU than a conv call at these sizes.
         return torch.relu(F.linear(hidden.flatten(1), conv3.weight.flatten(1), conv3.bias))
 
 
@@ -120,7 +120,7 @@ class PolicySnapshot:
 
     Same function as ``policy.get_distribution``/``predict_values`` (test_ppo checks them equal
     to float rounding), without autograd or torch's per-operator dispatch, which on a batch of
-    16-27 observations cost about 8x the arithmetic (scripts/bench_agent). Take a new snapshot
+    16-27 observations costs several times the arithmetic. Take a new snapshot
     whenever the parameters change (the PPO update).
     """
 
