@@ -89,22 +89,27 @@ def pretrain(novelty: str, out_dir: Path, seed: int = 0, max_steps: int = DEFAUL
 
 @dataclass(frozen=True)
 class Anneal:
-    """Learning rate and entropy bonus from ``PPOConfig``'s down to these, linearly over ``steps``."""
+    """Learning rate and entropy bonus from the initial values (default ``PPOConfig``'s) to the
+    final ones, linearly over ``steps`` real steps."""
 
     steps: int
     final_learning_rate: float
     final_ent_coef: float
+    initial_learning_rate: float | None = None
+    initial_ent_coef: float | None = None
 
     def at(self, done: int, config: PPOConfig) -> tuple[float, float]:
         """(learning rate, entropy coefficient) after ``done`` fine-tuning steps."""
         f = min(1.0, done / self.steps)
-        return (config.learning_rate + f * (self.final_learning_rate - config.learning_rate),
-                config.ent_coef + f * (self.final_ent_coef - config.ent_coef))
+        lr0 = config.learning_rate if self.initial_learning_rate is None else self.initial_learning_rate
+        ent0 = config.ent_coef if self.initial_ent_coef is None else self.initial_ent_coef
+        return lr0 + f * (self.final_learning_rate - lr0), ent0 + f * (self.final_ent_coef - ent0)
 
 
 def finetune(novelty: str, directory: Path, anneal: Anneal, seed: int = 0, window: int = PRETRAIN_WINDOW,
              eval_seeds: tuple[int, ...] = (0, 1, 2), progress: bool = True, save_every: int = DEFAULT_SAVE_EVERY) -> dict[str, Any]:
-    """Continue the checkpoint in ``directory`` under ``anneal``, in place; resumable.
+    """Continue the checkpoint in ``directory`` under ``anneal``, in place; resumable. A new
+    schedule on a fine-tuned checkpoint is a further stage (earlier ones stay in meta.json).
 
     The summary (in meta.json beside the original pretraining one) has the training return of
     the last ``window`` episodes and Table 1's pre-novelty performance of the result on
@@ -115,6 +120,8 @@ def finetune(novelty: str, directory: Path, anneal: Anneal, seed: int = 0, windo
     previous = meta.get("finetune")
     resumed = previous is not None and previous["anneal"] == asdict(anneal)
     done_before = previous["real_steps"] if resumed else 0
+    if previous is not None and not resumed:  # a new stage on top of a finished one: keep its record
+        meta["earlier_finetunes"] = meta.get("earlier_finetunes", []) + [previous]
     if done_before < anneal.steps:
         _anneal(novelty, directory, meta, anneal, done_before, seed, window, progress, save_every)
         meta = json.loads(meta_path.read_text())
@@ -140,7 +147,8 @@ def _anneal(novelty: str, directory: Path, meta: dict[str, Any], anneal: Anneal,
         summary = {"anneal": asdict(anneal), "seed": seed, "real_steps": done_before + agent.real_steps,
                    "final_return": recent_return(agent, window), "window": window, "rules": len(agent.rule_model),
                    "seconds": round(seconds, 1), "steps_per_second": round(agent.real_steps / seconds, 1), **provenance()}
-        agent.save(directory, meta={"pretrain": meta["pretrain"], "finetune": summary})
+        history = {key: meta[key] for key in ("pretrain", "earlier_finetunes") if key in meta}
+        agent.save(directory, meta={**history, "finetune": summary})
 
     next_save = save_every
     while done_before + agent.real_steps < anneal.steps:
@@ -172,11 +180,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--finetune-steps", type=int, default=None, help="instead of pretraining, continue the checkpoint in place for this many real steps with learning rate and entropy annealed (resumable)")
     parser.add_argument("--final-lr", type=float, default=1e-4, help="learning rate at the end of --finetune-steps (default %(default)s)")
     parser.add_argument("--final-ent-coef", type=float, default=0.0, help="entropy coefficient at the end of --finetune-steps (default %(default)s)")
+    parser.add_argument("--initial-lr", type=float, default=None, help="learning rate at the start of --finetune-steps (default: PPOConfig's)")
+    parser.add_argument("--initial-ent-coef", type=float, default=None, help="entropy coefficient at the start of --finetune-steps (default: PPOConfig's)")
     args = parser.parse_args(argv)
     for novelty in args.novelty:
         out = shipped_checkpoint(novelty) if args.out is None else (args.out / novelty if len(args.novelty) > 1 else args.out)
         if args.finetune_steps is not None:
-            result = finetune(novelty, out, Anneal(args.finetune_steps, args.final_lr, args.final_ent_coef), args.seed, args.window)
+            result = finetune(novelty, out, Anneal(args.finetune_steps, args.final_lr, args.final_ent_coef, args.initial_lr, args.initial_ent_coef), args.seed, args.window)
             print(f"[finetune] {novelty}: {result['real_steps']} real steps, training return {result['final_return']:.3f}; "
                   f"Table 1 pre-novelty {json.dumps(result['deployed_pre_novelty'])} -> {out}")
             continue
