@@ -24,6 +24,7 @@
     generalise_novelty: false # true: a violated rule is relearned for its whole categorical context (setting 'best')
     save_period_s: 0.5
     rules_period_s: 1.0
+    stall_warn_s: 5.0
     diagnostics_period_s: 1.0
 
 /worldcloner/policy:

@@ -202,10 +202,16 @@ class LockstepDriver:
         return self.client.wait_for(answered, f"transition batch {seq}", procs=self.procs)
 
 
-def latest_counters(diagnostics: list[Any], node_prefix: str) -> dict[str, str]:
-    """Key-values of the newest /diagnostics status whose name starts with ``node_prefix``."""
+def latest_status(diagnostics: list[Any], node_prefix: str) -> Any:
+    """The newest /diagnostics status whose name starts with ``node_prefix`` (None: none yet)."""
     for array in reversed(diagnostics):
         for status in array.status:
             if status.name.startswith(node_prefix):
-                return {kv.key: kv.value for kv in status.values}
-    return {}
+                return status
+    return None
+
+
+def latest_counters(diagnostics: list[Any], node_prefix: str) -> dict[str, str]:
+    """Key-values of the newest /diagnostics status whose name starts with ``node_prefix``."""
+    status = latest_status(diagnostics, node_prefix)
+    return {} if status is None else {kv.key: kv.value for kv in status.values}

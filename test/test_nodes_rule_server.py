@@ -12,7 +12,8 @@ from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
 from worldcloner_ros.wire.codec import RejectKind, WireError
 from worldcloner_ros.wire.env_server import LockstepEnvServer
 from worldcloner_ros.wire.messages import ActionBatch, NoveltyEventMessage, RuleModelStatus, RuleSnapshot
-from worldcloner_ros.wire.rule_server import MODE_SUFFIX, RuleModelServer
+from worldcloner_ros.wire.rule_server import MODE_SUFFIX, STALL_BATCHES, RuleModelServer
+from worldcloner_ros.wire.sessions import JUMP_CONFIRM, MAX_SESSIONS, SESSION_EXPIRY_S, Admit
 
 ENV_ID = "NovGrid-LavaHurts-8x8-v0"
 NUM_ENVS = 8
@@ -110,3 +111,76 @@ def test_a_shipped_rules_file_deploys_frozen(tmp_path) -> None:
     assert status == RuleModelStatus(deployed.session, False, deployed.version, len(learner.model), 0, 0)
     snapshot = RuleSnapshot.from_wire(deployed.rule_set())
     assert snapshot.session == deployed.session and snapshot.model.to_json()["rules"] == learner.model.to_json()["rules"]
+
+
+def _forged(text: str, **fields) -> str:
+    """A real transition batch with some envelope fields replaced (still schema-valid)."""
+    return json.dumps({**json.loads(text), **fields})
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_a_forged_sequence_jump_is_rejected_and_the_real_stream_goes_on(tmp_path) -> None:
+    server = _server(tmp_path)
+    _, next_text = _stream()
+    first = next_text()
+    server.handle_transitions(first)
+    session = json.loads(first)["session"]
+    with pytest.raises(WireError, match=r"seq 10000001 of env session .* is 10000000 past the last accepted 1") as info:
+        server.handle_transitions(_forged(first, seq=10_000_001))
+    assert info.value.kind is RejectKind.SEQUENCE_JUMP
+    for _ in range(5):  # before the fix every one of these was a "duplicate": learning and detection went blind
+        server.handle_transitions(next_text())
+    assert server.counts["transition_batches_accepted"] == 6 and server.counts["transition_batches_duplicate"] == 0
+    assert server.transitions_seen == 6 * NUM_ENVS and server.counts["transition_batches_missed"] == 0
+    assert server.sequence.admit(session, 7).verdict is Admit.NEW
+
+
+def test_a_real_jump_beyond_the_window_is_adopted_once_consecutive_batches_continue_it(tmp_path) -> None:
+    server = _server(tmp_path)
+    _, next_text = _stream()
+    texts = [next_text() for _ in range(2)]
+    server.handle_transitions(texts[0])
+    far = [_forged(texts[1], seq=5000 + k) for k in range(JUMP_CONFIRM)]
+    for text in far[:-1]:
+        with pytest.raises(WireError):
+            server.handle_transitions(text)
+    server.handle_transitions(far[-1])  # the receiver fell behind: the stream really is there now
+    assert server.counts["sequence_jumps_adopted"] == 1 and server.counts["transition_batches_missed"] == (5000 + JUMP_CONFIRM - 1) - 1 - 1
+
+
+def test_env_sessions_are_bounded_and_expire(tmp_path) -> None:
+    clock = _Clock()
+    server = _server(tmp_path, clock=clock)
+    _, next_text = _stream()
+    real = next_text()
+    server.handle_transitions(real)
+    for k in range(100):  # replays under new session ids: 103 sessions before the fix
+        server.handle_transitions(_forged(real, session=f"forged{k:04d}"))
+    assert server.counts["env_sessions"] == MAX_SESSIONS and server.counts["env_sessions_evicted"] == 101 - MAX_SESSIONS
+    server.handle_transitions(next_text())  # the real session (evicted) is simply taken up again
+    clock.now += SESSION_EXPIRY_S + 1
+    server.handle_transitions(next_text())
+    assert server.counts["env_sessions"] == 1 and server.counts["env_sessions_expired"] == MAX_SESSIONS
+
+
+def test_a_blinded_stream_is_reported_until_batches_are_accepted_again(tmp_path) -> None:
+    clock = _Clock()
+    server = _server(tmp_path, clock=clock, stall_s=2.0)
+    _, next_text = _stream()
+    text = next_text()
+    server.handle_transitions(text)
+    for _ in range(STALL_BATCHES):
+        server.handle_transitions(text)  # duplicates only
+    assert server.health() == [], "not for long enough yet"
+    clock.now += 2.5
+    (warning,) = server.health()
+    assert warning.startswith(f"transition stream blinded: {STALL_BATCHES} batches received in 2 s, none accepted")
+    server.handle_transitions(next_text())
+    assert server.health() == []

@@ -8,15 +8,17 @@ import json
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
-from conftest import LockstepDriver, latest_counters
+from conftest import LockstepDriver, latest_counters, latest_status
 from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
 from worldcloner_ros.nodes import qos
 from worldcloner_ros.wire import names
 from worldcloner_ros.wire.codec import default_codec
+from worldcloner_ros.wire.messages import ActionBatch, Expectation
+from worldcloner_ros.wire.sessions import MAX_SESSIONS
 from worldcloner_ros.world_model import RuleModel
 
 pytestmark = pytest.mark.ros
@@ -35,6 +37,11 @@ FAST = {"diagnostics_period_s": 0.1}
 CALL_ATTEMPTS = 6
 #: Batches between waits for the rule model to catch up (its reader keeps the last 100).
 PACE = 50
+#: rule_model_node's stall_warn_s here (its default is 5 s).
+STALL_WARN_S = 1.0
+#: Replays of a real batch under new session ids (each a new "env session" before the fix).
+FORGED_SESSIONS = 100
+RULES_PREFIX = f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}"
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +49,7 @@ def system(node_factory, ros_client, tmp_path_factory):
     state_file = tmp_path_factory.mktemp("rule_model") / "rules.json"
     env = node_factory("env_node", env_id=ENV_ID, num_envs=NUM_ENVS, seed=SEED, render_rate_hz=0.0, **FAST)
     rules = node_factory("rule_model_node", env_id=ENV_ID, state_file=str(state_file), learning=True,
-                         save_period_s=0.2, rules_period_s=0.2, **FAST)
+                         save_period_s=0.2, rules_period_s=0.2, stall_warn_s=STALL_WARN_S, **FAST)
     driver = LockstepDriver(ros_client, ENV_ID, (env,))
     novelty = ros_client.collect(String, names.NOVELTY, qos.NOVELTY)
     diagnostics = ros_client.collect(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
@@ -97,14 +104,54 @@ def test_lockstep_over_ros_equals_the_in_process_env(system, ros_client) -> None
             np.testing.assert_array_equal(getattr(batch.step, name), getattr(step, name), err_msg=name)
 
 
+def _wait_rule_model(system, client, key: str, value: int) -> None:
+    """Until rule_model_node's diagnostics say ``key == value``."""
+    try:
+        client.wait_for(lambda: latest_counters(system["diagnostics"], RULES_PREFIX).get(key) == str(value),
+                        f"rule_model_node's {key} == {value}", procs=(system["rules"],))
+    except pytest.fail.Exception as failure:
+        raise AssertionError(f"{failure}\nlatest rule_model_node counters: {latest_counters(system['diagnostics'], RULES_PREFIX)}") from None
+
+
 def _wait_rule_model_batches(system, client, batches: int) -> None:
     """Until rule_model_node's diagnostics count ``batches`` accepted transition batches."""
-    prefix = f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}"
-    try:
-        client.wait_for(lambda: latest_counters(system["diagnostics"], prefix).get("transition_batches_accepted") == str(batches),
-                        f"rule_model_node to accept {batches} transition batches", procs=(system["rules"],))
-    except pytest.fail.Exception as failure:
-        raise AssertionError(f"{failure}\nlatest rule_model_node counters: {latest_counters(system['diagnostics'], prefix)}") from None
+    _wait_rule_model(system, client, "transition_batches_accepted", batches)
+
+
+def test_forged_batches_neither_blind_nor_flood_the_rule_model_and_a_blinded_stream_warns(system, ros_client) -> None:
+    (batch, _), = _drive(system, 1)
+    real = json.loads(batch.to_wire())
+    forger = ros_client.publisher(String, names.TRANSITIONS, qos.TRANSITIONS)
+    # one batch of the live session 1E7 ahead: before the fix every later real batch was a
+    # "duplicate" (nothing learned, nothing checked, no warning)
+    forger.publish(String(data=json.dumps({**real, "seq": real["seq"] + 10**7})))
+    _wait_rule_model(system, ros_client, "rejected_sequence_jump", 1)
+    _drive(system, 30)  # paced on the exact accepted count: every real batch still learned
+    # replays under new session ids: sessions stay bounded (before: one more per replay)
+    for k in range(FORGED_SESSIONS):
+        forger.publish(String(data=json.dumps({**real, "session": f"forged{k:05d}"})))
+        if (k + 1) % PACE == 0:
+            _wait_rule_model(system, ros_client, "env_sessions_started", k + 2)
+    system["joined_before"] -= FORGED_SESSIONS  # each replay is a first batch of its session: accepted
+    counts = latest_counters(system["diagnostics"], RULES_PREFIX)
+    assert int(counts["env_sessions"]) <= MAX_SESSIONS and int(counts["env_sessions_evicted"]) >= FORGED_SESSIONS - MAX_SESSIONS
+    _drive(system, 10)
+    # a blinded stream: batches keep arriving (env_node republishes the last one) but none is new
+    driver = system["driver"]
+
+    def blinded() -> bool:
+        status = latest_status(system["diagnostics"], RULES_PREFIX)
+        return status is not None and status.level == DiagnosticStatus.WARN and "transition stream blinded" in status.message
+
+    for _ in range(1000):
+        if blinded():
+            break
+        driver.publish_text(ActionBatch(driver.seq, ENV_ID, [0] * NUM_ENVS).to_wire())
+        driver.wait_transition(driver.seq, Expectation(ENV_ID, NUM_ENVS))
+    ros_client.wait_for(blinded, "rule_model_node's diagnostics to report the blinded stream", procs=(system["rules"],))
+    _drive(system, 5)
+    ros_client.wait_for(lambda: "blinded" not in latest_status(system["diagnostics"], RULES_PREFIX).message,
+                        "the warning to clear once batches are accepted again", procs=(system["rules"],))
 
 
 def test_rule_model_learns_freezes_then_detects_the_injected_novelty(system, ros_client) -> None:

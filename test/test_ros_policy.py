@@ -5,6 +5,7 @@ inputs are rejected and counted; it saves checkpoints on request and on SIGINT."
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from worldcloner_ros.agent.lifecycle import META_FILE, POLICY_FILE, RULES_FILE
 from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch, Outcome
 from worldcloner_ros.nodes import qos
 from worldcloner_ros.wire import names
+from worldcloner_ros.schemas import default_schemas
 from worldcloner_ros.wire.codec import WireError, default_codec
 from worldcloner_ros.envs.topdown import TILE_PX
 from worldcloner_ros.world_model import RuleModel
@@ -140,6 +142,60 @@ def test_policy_node_rejects_hostile_novelty_and_rule_payloads_and_keeps_driving
     assert sent == EXAMPLES * (BURST + 1)
     assert _latest_status(system)["mode"] == "deploy" and not _latest_status(system)["novelty_seen"]
     assert _first_event(system) is None
+
+
+def _overlap(doc: dict) -> None:
+    """Rule 1 gets rule 0's action and its first AABI (added to its own)."""
+    first, second = doc["rules"][0], doc["rules"][1]
+    second["action"] = first["action"]
+    second["precondition"].append({**first["precondition"][0], "counts": [0] * len(second["effects"])})
+
+
+def _interval(doc: dict, feature: str, bounds: object) -> None:
+    doc["rules"][0]["precondition"][0]["interval"][feature] = bounds
+
+
+#: Rule sets the schema accepts but no rule model can be (each crashed policy_node before).
+UNLOADABLE = {
+    "counts of the wrong length": lambda d: d["rules"][0]["precondition"][0]["counts"].append(1),
+    "overlapping AABIs of one action": _overlap,
+    "an unknown feature name": lambda d: _interval(d, "warp_drive", {"min": 0, "max": 1}),
+    "min > max": lambda d: _interval(d, "agent_x", {"min": 5, "max": 2}),
+    "an action outside the model": lambda d: d.update(num_actions=3),
+    "a duplicate feature name": lambda d: d["feature_schema"]["features"].append(d["feature_schema"]["features"][0]),
+}
+#: Nesting far past what the parser or jsonschema can recurse through.
+DEEP = 100_000
+
+
+def test_policy_rejects_rule_sets_it_cannot_load_and_keeps_the_last_good_one(system, ros_client) -> None:
+    reply = ros_client.call(Trigger, names.DUMP_RULES, Trigger.Request(), system["procs"], attempts=CALL_ATTEMPTS)
+    real = default_codec().decode("rule_snapshot", reply.message)
+    kept = _wait_status(system, ros_client, "the real rule set", lambda s: s.get("rules_version") == real["rules_version"])
+    rules = ros_client.publisher(String, names.RULES, qos.RULES)
+    counts = lambda: latest_counters(system["diagnostics"], POLICY_PREFIX)  # noqa: E731
+    before = {k: int(v) for k, v in counts().items() if k.startswith("rejected_")}
+    texts = []
+    for what, edit in UNLOADABLE.items():
+        doc = copy.deepcopy(real["rule_set"])
+        edit(doc)
+        default_schemas().check("rule_set", doc)  # valid by the schema: only loading can tell
+        texts.append((what, json.dumps({**real, "rules_version": real["rules_version"] + 1, "rule_set": doc})))
+    deep = json.dumps({**real, "rules_version": real["rules_version"] + 1, "rule_set": {}})
+    texts.append(("deep nesting", deep.replace('"rule_set": {}', '"rule_set": ' + "[" * DEEP + "]" * DEEP)))
+    assert len(texts[-1][1]) > 2 * DEEP
+    for n, (what, text) in enumerate(texts, start=1):
+        steps = _latest_status(system)["real_steps"]
+        rules.publish(String(data=text))  # the rules reader keeps only the newest: one at a time
+        ros_client.wait_for(lambda: int(counts().get("rejected_total", 0)) == before["rejected_total"] + n, f"the rule set with {what} rejected",
+                            procs=system["procs"])
+        _wait_status(system, ros_client, "the policy to keep stepping", lambda s: s["real_steps"] > steps)
+    after = counts()
+    assert int(after["rejected_unloadable_rule_set"]) - before["rejected_unloadable_rule_set"] == len(UNLOADABLE)
+    assert int(after["rejected_too_deep"]) - before["rejected_too_deep"] == 1
+    status = _latest_status(system)
+    assert status["rules_version"] == kept["rules_version"] and status["rules_session"] == real["session"], "the last good set is kept"
+    assert "rejected message on /worldcloner/rules: rule_snapshot field rule_set: rule" in system["policy"].log()
 
 
 def test_policy_recovers_when_env_node_is_killed_and_restarted(system, ros_client, node_factory) -> None:

@@ -65,10 +65,10 @@ class Schemas:
         documents = {p.name[: -len(_SCHEMA_SUFFIX)]: json.loads(p.read_text()) for p in sorted(directory.glob("*" + _SCHEMA_SUFFIX))}
         if not documents:
             raise FileNotFoundError(f"no *{_SCHEMA_SUFFIX} files in {directory}")
-        definitions = documents.get(COMMON_SCHEMA, {}).get("$defs", {})
-        # Shared definitions are inlined once here: resolving $ref per message doubles the cost.
+        common = documents.get(COMMON_SCHEMA, {}).get("$defs", {})
+        # Definitions are inlined once here: resolving a $ref per value costs more than the check.
         self._validators = {
-            name: WireValidator(_inline_common_refs(doc, definitions))
+            name: WireValidator(_inline_refs(doc, {f"{_URN_PREFIX}{COMMON_SCHEMA}#/$defs/": common, "#/$defs/": doc.get("$defs", {})}))
             for name, doc in documents.items() if name != COMMON_SCHEMA
         }
 
@@ -193,19 +193,20 @@ def _fast_properties(validator: Any, properties: Mapping[str, Any], instance: An
 WireValidator = validators.extend(Draft202012Validator, {"properties": _fast_properties})
 
 
-def _inline_common_refs(node: Any, definitions: Mapping[str, Any]) -> Any:
-    """``node`` with every ``{"$ref": "urn:worldcloner:msg:common#/$defs/X", ...}`` replaced by X
-    (sibling keywords such as ``description`` kept)."""
+def _inline_refs(node: Any, definitions: Mapping[str, Mapping[str, Any]]) -> Any:
+    """``node`` with every ``{"$ref": "<prefix>X", ...}`` whose prefix is a key of
+    ``definitions`` (the common file's ``$defs``, the document's own) replaced by definition X,
+    sibling keywords such as ``description`` kept. The schemas here have no recursive $refs."""
     if isinstance(node, list):
-        return [_inline_common_refs(item, definitions) for item in node]
+        return [_inline_refs(item, definitions) for item in node]
     if not isinstance(node, dict):
         return node
     ref = node.get("$ref", "")
-    prefix = f"{_URN_PREFIX}{COMMON_SCHEMA}#/$defs/"
-    if ref.startswith(prefix):
-        name = ref[len(prefix):]
-        if name not in definitions:
-            raise KeyError(f"{ref!r}: no definition {name!r} in {COMMON_SCHEMA}{_SCHEMA_SUFFIX}")
-        merged = {**definitions[name], **{k: v for k, v in node.items() if k != "$ref"}}
-        return _inline_common_refs(merged, definitions)
-    return {key: _inline_common_refs(value, definitions) for key, value in node.items()}
+    for prefix, defs in definitions.items():
+        if ref.startswith(prefix):
+            name = ref[len(prefix):]
+            if name not in defs:
+                raise KeyError(f"{ref!r}: no definition {name!r}")
+            merged = {**defs[name], **{k: v for k, v in node.items() if k != "$ref"}}
+            return _inline_refs(merged, definitions)
+    return {key: _inline_refs(value, definitions) for key, value in node.items()}

@@ -23,7 +23,7 @@ from worldcloner_ros.nodes import qos
 from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
 from worldcloner_ros.wire import names
 from worldcloner_ros.wire.codec import WireError
-from worldcloner_ros.wire.rule_server import RuleModelServer
+from worldcloner_ros.wire.rule_server import STALL_S, RuleModelServer
 
 #: Where the rule set is persisted when ``state_file`` is left empty (under ROS_HOME).
 DEFAULT_STATE_NAME = "worldcloner/rule_model.json"
@@ -40,6 +40,7 @@ PARAMS = (
           "categorical context at once (the 'best' setting; the paper splits off one state at a time)"),
     Param("save_period_s", 0.5, "check this often whether the rule set changed and save it"),
     Param("rules_period_s", 1.0, "publish a rules snapshot this often when the version changed"),
+    Param("stall_warn_s", STALL_S, "/diagnostics turns WARN when transition batches keep arriving but none was accepted for this long"),
     DIAGNOSTICS_PERIOD,
 )
 
@@ -60,9 +61,9 @@ class RuleModelNode(Node):
             schema, p["env_id"], state_file=state_file,
             rules_file=Path(p["rules_file"]) if p["rules_file"] else None, learning=p["learning"],
             detector_n=p["detector_n"], freeze_after=p["freeze_after_transitions"], relearn_on_novelty=p["relearn_on_novelty"],
-            generalise_novelty=p["generalise_novelty"],
+            generalise_novelty=p["generalise_novelty"], stall_s=p["stall_warn_s"],
         )
-        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model", self.server.counts)
+        self.diagnostics = Diagnostics(self, p["diagnostics_period_s"], "rule model", self.server.counts, self.server.health)
         self.diagnostics.values.update(session=self.server.session)
         self._novelty = self.create_publisher(String, names.NOVELTY, qos.NOVELTY)
         self._rules = self.create_publisher(String, names.RULES, qos.RULES)

@@ -47,12 +47,16 @@ class Diagnostics:
     """Named counters (messages accepted, rejected by kind, ...) published on /diagnostics.
 
     A rejection is logged with what was wrong and counted under ``rejected_<kind>`` and
-    ``rejected_total``; level is WARN once anything was rejected, so a monitor sees it.
+    ``rejected_total``; level is WARN once anything was rejected, or while ``health`` reports
+    something (e.g. a blinded stream), so a monitor sees it.
     """
 
-    def __init__(self, node: Node, period_s: float, component: str, counts: Counter[str] | None = None) -> None:
-        """``counts``: a counter the wrapped core object already keeps (shared, not copied)."""
+    def __init__(self, node: Node, period_s: float, component: str, counts: Counter[str] | None = None,
+                 health: Callable[[], list[str]] | None = None) -> None:
+        """``counts``: a counter the wrapped core object already keeps (shared, not copied);
+        ``health``: the wrapped object's current warnings."""
         self._node = node
+        self._health = health
         self._name = f"{node.get_fully_qualified_name()}: {component}"
         self.counts: Counter[str] = Counter() if counts is None else counts
         self.values: dict[str, str] = {}
@@ -71,8 +75,9 @@ class Diagnostics:
     def publish(self) -> None:
         status = DiagnosticStatus(name=self._name, hardware_id=self._node.get_name())
         rejected = self.counts["rejected_total"]
-        status.level = DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK
-        status.message = f"{rejected} message(s) rejected" if rejected else "ok"
+        warnings = (self._health() if self._health is not None else []) + ([f"{rejected} message(s) rejected"] if rejected else [])
+        status.level = DiagnosticStatus.WARN if warnings else DiagnosticStatus.OK
+        status.message = "; ".join(warnings) or "ok"
         keys = sorted(set(self.counts) | {f"rejected_{kind.value}" for kind in RejectKind} | {"rejected_total"})
         status.values = [KeyValue(key=k, value=str(self.counts[k])) for k in keys]
         status.values += [KeyValue(key=k, value=v) for k, v in sorted(self.values.items())]

@@ -3,8 +3,12 @@
 Learning: every real transition updates the :class:`RuleModel` (Algorithm 1). Frozen: the
 :class:`NoveltyDetector` checks every transition; its first event is published and, with
 ``relearn_on_novelty``, learning resumes (the paper's adapt phase). Sequence numbers keep the
-stream honest: a republished batch (same session, seq already seen) is skipped so nothing is
-learned twice, a gap is counted, and a new env session starts a fresh count. The rule set is
+stream honest (:class:`~worldcloner_ros.wire.sessions.SequenceGuard`, per env session): a
+republished batch (same session, seq already seen) is skipped so nothing is learned twice, a
+gap is counted, a jump far beyond the last seq is rejected instead of adopted (one forged
+batch must not make every real one after it look old), and env sessions are bounded and
+expire. A stream that arrives but has nothing accepted for ``stall_s`` (all duplicates or
+rejected: blinded) is reported by :meth:`RuleModelServer.health`. The rule set is
 saved atomically whenever it changed, so a restart (even after ``kill -9``) reloads it, and
 the learn/frozen switch beside it (``<state_file>.mode.json``: the rule set format has no
 place for it), so a restarted node resumes in the phase it was in.
@@ -13,20 +17,27 @@ place for it), so a restarted node resumes in the phase it was in.
 from __future__ import annotations
 
 import json
+import time
 from collections import Counter
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from worldcloner_ros.envs import Outcome
 from worldcloner_ros.envs.features import FeatureSchema
+from worldcloner_ros.wire.codec import RejectKind, WireError
 from worldcloner_ros.wire.messages import Expectation, NoveltyEventMessage, RuleModelStatus, RuleSnapshot, TransitionBatch
-from worldcloner_ros.wire.sessions import new_session
+from worldcloner_ros.wire.sessions import Admit, SequenceGuard, new_session
 from worldcloner_ros.world_model import NoveltyDetector, RuleModel
 from worldcloner_ros.world_model.serialization import write_atomic
 
 #: Suffix of the file beside the state file that keeps the learn/frozen switch.
 MODE_SUFFIX = ".mode.json"
+#: Seconds without an accepted batch, while batches arrive, before the stream is reported blinded.
+STALL_S = 5.0
+#: Batches that must have arrived unaccepted before that (a paused loop sends none).
+STALL_BATCHES = 10
 
 
 class RuleModelServer:
@@ -44,6 +55,8 @@ class RuleModelServer:
         freeze_after: int,
         relearn_on_novelty: bool,
         generalise_novelty: bool = False,
+        stall_s: float = STALL_S,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.env_id = env_id
         self.session = new_session()
@@ -69,24 +82,32 @@ class RuleModelServer:
         self.novelty_events = 0
         self.transitions_seen = 0
         self._saved_version = self.model.version if self.loaded_from == state_file else -1
-        self._session: str | None = None
-        self._last_seq = 0
+        self.sequence = SequenceGuard("env", self.counts, clock=clock)
+        self.stall_s = stall_s
+        self._clock = clock
+        self._accepted_at = clock()
+        self._received_since_accepted = 0
 
     # -- the stream ---------------------------------------------------------------------------
 
     def handle_transitions(self, text: str) -> list[str]:
         """Learn from or check one transition batch; the novelty event payloads it raised.
 
-        Raises ``WireError`` if the batch is invalid."""
+        Raises ``WireError`` if the batch is invalid or jumps beyond the sequence window."""
+        self._received_since_accepted += 1
         batch = TransitionBatch.from_wire(text, self.expect)
-        if batch.session != self._session:
-            self._session, self._last_seq = batch.session, batch.seq - 1
-            self.counts["env_sessions"] += 1
-        if batch.seq <= self._last_seq:
+        admission = self.sequence.admit(batch.session, batch.seq)
+        self.counts["env_sessions"] = self.sequence.sessions
+        if admission.verdict is Admit.JUMP:
+            raise WireError(RejectKind.SEQUENCE_JUMP,
+                            f"transition_batch seq {batch.seq} of env session {batch.session} is {batch.seq - admission.last_seq} past "
+                            f"the last accepted {admission.last_seq} (at most {self.sequence.window}): rejected, not adopted "
+                            f"(unless {self.sequence.confirm} consecutive batches continue it)")
+        if admission.verdict is Admit.DUPLICATE:
             self.counts["transition_batches_duplicate"] += 1
             return []
-        self.counts["transition_batches_missed"] += batch.seq - self._last_seq - 1
-        self._last_seq = batch.seq
+        self.counts["transition_batches_missed"] += admission.missed
+        self._accepted_at, self._received_since_accepted = self._clock(), 0
         events = []
         for i in range(batch.num_envs):
             event = self._observe(batch, i)
@@ -94,6 +115,15 @@ class RuleModelServer:
                 events.append(event)
         self.counts["transition_batches_accepted"] += 1
         return events
+
+    def health(self) -> list[str]:
+        """Warnings for /diagnostics: batches keep arriving but none was accepted for ``stall_s``
+        (every one a duplicate or rejected: the stream is blinded, detection with it)."""
+        quiet_s = self._clock() - self._accepted_at
+        if self._received_since_accepted < STALL_BATCHES or quiet_s < self.stall_s:
+            return []
+        return [f"transition stream blinded: {self._received_since_accepted} batches received in {quiet_s:.0f} s, none accepted "
+                f"(duplicates {self.counts['transition_batches_duplicate']}, rejected {self.counts['rejected_total']} in all)"]
 
     def _observe(self, batch: TransitionBatch, i: int) -> str | None:
         step = batch.step
