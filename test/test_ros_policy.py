@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import pytest
@@ -198,6 +199,80 @@ def test_policy_rejects_rule_sets_it_cannot_load_and_keeps_the_last_good_one(sys
     assert "rejected message on /worldcloner/rules: rule_snapshot field rule_set: rule" in system["policy"].log()
 
 
+SROS2_POLICY = Path(__file__).resolve().parents[1] / "config" / "sros2_policy.xml"
+
+
+def sros2_grants() -> dict[tuple[str, str], dict[str, set[str]]]:
+    """(namespace, node) -> {publish, subscribe, reply, request: fully qualified names} of every
+    profile in the SROS2 policy (relative names resolved in the profile's namespace, ``~`` to
+    the node)."""
+    out: dict[tuple[str, str], dict[str, set[str]]] = {}
+    for profile in ElementTree.parse(SROS2_POLICY).getroot().iter("profile"):
+        ns, node = profile.get("ns"), profile.get("node")
+        grants = out.setdefault((ns, node), {"publish": set(), "subscribe": set(), "reply": set(), "request": set()})
+        for group in profile:
+            verbs = [verb for verb in grants if group.get(verb) == "ALLOW"]
+            for item in group:
+                name = item.text.strip()
+                name = f"{ns}/{node}/{name[2:]}" if name.startswith("~/") else name if name.startswith("/") else f"{ns}/{name}"
+                for verb in verbs:
+                    grants[verb].add(name)
+    return out
+
+
+def _rejections(system) -> dict[str, int]:
+    return {k: int(v) for k, v in latest_counters(system["diagnostics"], POLICY_PREFIX).items() if k.startswith("rejected_")}
+
+
+def test_policy_takes_rule_sets_only_from_the_bound_rule_model_session_with_newer_versions(system, ros_client) -> None:
+    reply = ros_client.call(Trigger, names.DUMP_RULES, Trigger.Request(), system["procs"], attempts=CALL_ATTEMPTS)
+    real = default_codec().decode("rule_snapshot", reply.message)
+    _wait_status(system, ros_client, "the replica bound to the rule model", lambda s: s.get("rules_session") == real["session"])
+    rules = ros_client.publisher(String, names.RULES, qos.RULES)
+    before = _rejections(system)
+    # a loadable rule set under another session (anyone can publish on the topic): before, it was imagined with
+    rules.publish(String(data=json.dumps({**real, "session": "0f0f0f0f0f0f0f0f", "rules_version": real["rules_version"] + 100})))
+    ros_client.wait_for(lambda: _rejections(system).get("rejected_foreign_session", 0) == before["rejected_foreign_session"] + 1,
+                        "the foreign session refuted by the rule model's answer", procs=system["procs"])
+    rules.publish(String(data=json.dumps(real)))  # a replay of the bound session's current version
+    ros_client.wait_for(lambda: _rejections(system).get("rejected_stale_version", 0) == before["rejected_stale_version"] + 1,
+                        "the replayed version rejected", procs=system["procs"])
+    status = _latest_status(system)
+    assert status["rules_session"] == real["session"] and status["rules_version"] == real["rules_version"]
+    assert "answers for session " + real["session"] in system["policy"].log()
+
+
+def test_the_graph_is_exactly_what_the_sros2_policy_grants(system, ros_client) -> None:
+    """config/sros2_policy.xml allows each node exactly the topics and services it uses."""
+    granted = sros2_grants()
+    node = ros_client.node
+    queries = {"publish": node.get_publisher_names_and_types_by_node, "subscribe": node.get_subscriber_names_and_types_by_node,
+               "reply": node.get_service_names_and_types_by_node, "request": node.get_client_names_and_types_by_node}
+
+    def graph() -> dict:
+        return {(ns, name): {verb: {topic for topic, _ in query(name, ns)} for verb, query in queries.items()}
+                for ns, name in granted if (name, ns) in node.get_node_names_and_namespaces()}
+
+    running = {(names.NAMESPACE, n) for n in (names.ENV_NODE, names.RULE_MODEL_NODE, names.POLICY_NODE, f"{names.POLICY_NODE}_env")}
+
+    # RosBatchEnv makes a fresh reset client per try (a killed env_node's endpoint can linger) and
+    # drops it after the reply: granted, but only in the graph while a reset is under way
+    transient = {((names.NAMESPACE, f"{names.POLICY_NODE}_env"), "request"): {f"{names.NAMESPACE}/{names.RESET}"}}
+
+    def differences() -> dict:
+        now = graph()
+        return {(key, verb): {"used, not granted": sorted(now[key][verb] - granted[key][verb]),
+                              "granted, not used": sorted(granted[key][verb] - now[key][verb])}
+                for key in running & set(now) for verb in granted[key]
+                if now[key][verb] | transient.get((key, verb), set()) != granted[key][verb]}
+
+    try:
+        ros_client.wait_for(lambda: set(graph()) >= running and not differences(), "the graph to match the policy", timeout=30,
+                            procs=system["procs"])
+    except pytest.fail.Exception:
+        pytest.fail(f"nodes {sorted(set(graph()))}; policy and graph differ: {differences()}")
+
+
 def test_policy_recovers_when_env_node_is_killed_and_restarted(system, ros_client, node_factory) -> None:
     policy_counts = lambda: latest_counters(system["diagnostics"], POLICY_PREFIX)  # noqa: E731
     system["env"].kill9()
@@ -220,6 +295,17 @@ def test_injected_novelty_switches_the_policy_into_imagination_mixed_adaptation(
     status = _wait_status(system, ros_client, "imagined transitions in the update buffer",
                           lambda s: s["imagined_steps"] > 0 and s["policy_update_transitions"] > 0)
     assert status["real_steps"] > 0
+
+
+def test_policy_binds_a_restarted_rule_model_after_asking_it(system, ros_client, node_factory) -> None:
+    old = _latest_status(system)["rules_session"]
+    system["rules"].kill9()
+    system["rules"] = node_factory("rule_model_node", **system["rules"].params)
+    system["procs"] = (system["env"], system["rules"], system["policy"])
+    reply = ros_client.call(Trigger, names.DUMP_RULES, Trigger.Request(), system["procs"], attempts=CALL_ATTEMPTS)
+    new = default_codec().decode("rule_snapshot", reply.message)["session"]
+    assert new != old, "a new process, a new session"
+    _wait_status(system, ros_client, "the replica bound to the restarted rule model", lambda s: s["rules_session"] == new)
 
 
 def test_policy_saves_checkpoints_on_request_and_on_sigint(system, ros_client) -> None:

@@ -13,12 +13,15 @@ Saves a checkpoint on request and on shutdown.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from rclpy._rclpy_pybind11 import RCLError  # rclpy exposes its C errors only here
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.task import Future
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -31,7 +34,8 @@ from worldcloner_ros.nodes.ros_batch_env import LoopStopped, RosBatchEnv
 from worldcloner_ros.nodes.runtime import DIAGNOSTICS_PERIOD, Diagnostics, Param, declare_params, run_node
 from worldcloner_ros.wire import names
 from worldcloner_ros.wire.codec import WireError
-from worldcloner_ros.wire.messages import CheckpointSaved, Expectation, NoveltyEventMessage, PolicyStatus, RuleSnapshot
+from worldcloner_ros.wire.messages import CheckpointSaved, Expectation, NoveltyEventMessage, PolicyStatus
+from worldcloner_ros.wire.rule_replica import Intake, RuleReplica
 
 #: ``eta`` parameter value meaning "the setting's own mixing ratio".
 SETTING_ETA = -1.0
@@ -41,6 +45,10 @@ RETURN_WINDOW = 50
 EXECUTOR_THREADS = 3
 #: Seconds a save_checkpoint call waits for the agent thread to reach its next step.
 SAVE_WAIT_S = 30.0
+#: How often a due question to the rule model is sent / its answer looked for (seconds).
+QUESTION_POLL_S = 0.1
+#: Seconds a question to the rule model may go unanswered before it is asked again.
+QUESTION_TIMEOUT_S = 5.0
 
 PARAMS = (
     Param("env_id", "NovGrid-LavaHurts-8x8-v0", "gymnasium id of the env env_node runs (transitions of others are rejected)"),
@@ -74,8 +82,10 @@ class PolicyNode(Node):
         wire = MutuallyExclusiveCallbackGroup()
         self.checkpoint = Path(p["checkpoint"]) if p["checkpoint"] else shipped_checkpoint_of_env(p["env_id"])
         self.agent: WorldClonerAgent | None = None
-        self.rules_version: int | None = None
-        self.rules_session: str | None = None
+        self.replica = RuleReplica(self.expect, f"the rule model's {self.resolve_service_name(names.DUMP_RULES)} service")
+        self._question: Future | None = None
+        self._question_due = False
+        self._asked_at = 0.0
         self.novelty_seen = False
         self.stopped = False
         self._status = self.create_publisher(String, names.POLICY_STATUS, qos.POLICY_STATUS)
@@ -83,6 +93,8 @@ class PolicyNode(Node):
         self._rules_topic = self.resolve_topic_name(names.RULES)
         self.create_subscription(String, names.NOVELTY, self._on_novelty, qos.NOVELTY, callback_group=wire)
         self.create_subscription(String, names.RULES, self._on_rules, qos.RULES, callback_group=wire)
+        self._dump_rules = self.create_client(Trigger, names.DUMP_RULES, callback_group=wire)
+        self.create_timer(QUESTION_POLL_S, self._pump_question, callback_group=wire)
         self.create_service(Trigger, names.SAVE_CHECKPOINT, self._on_save, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(p["status_period_s"], self.publish_status)
         self._worker = threading.Thread(target=self._drive, name="agent", daemon=True)
@@ -106,6 +118,8 @@ class PolicyNode(Node):
             else:
                 self.agent = WorldClonerAgent(self.env, adaptation=adaptation, seed=p["seed"])
                 self.get_logger().info("no checkpoint: a fresh policy pretrains")
+            if self.replica.current is not None:  # adopted before the agent existed
+                self.agent.set_world_model(self.replica.current.model)
             self.publish_status()
             while p["real_steps"] == 0 or self.agent.real_steps < p["real_steps"]:
                 self.agent.iterate()
@@ -113,6 +127,8 @@ class PolicyNode(Node):
         except LoopStopped:
             pass
         except Exception as error:  # the node stays up to report it; the loop cannot go on
+            if isinstance(error, RCLError) and not self.context.ok():
+                return  # SIGINT/SIGTERM shut the context down while this thread was publishing
             self.get_logger().error(f"agent loop stopped: {type(error).__name__}: {error}")
             raise
         finally:
@@ -140,14 +156,45 @@ class PolicyNode(Node):
         self.publish_status()
 
     def _on_rules(self, msg: String) -> None:
+        """A rule snapshot: taken if it is the bound session's next; another session is asked
+        about (the rule model's dump_rules service answers for itself)."""
+        self.diagnostics.count("rule_snapshots_received")
         try:
-            snapshot = RuleSnapshot.from_wire(msg.data, self.expect)
+            intake = self.replica.offer(msg.data)
         except WireError as error:
             self.diagnostics.reject(error, self._rules_topic)
             return
-        self.diagnostics.count("rule_snapshots_received")
-        self.rules_version, self.rules_session = snapshot.version, snapshot.session
-        self.env.post(lambda: self.agent is not None and self.agent.set_world_model(snapshot.model))
+        self._take(intake)
+
+    def _pump_question(self) -> None:
+        """Send a due question once the service is there; take its answer; re-ask one unanswered."""
+        question = self._question
+        if question is not None and question.done():
+            self._question = None
+            try:
+                self._take(self.replica.answer(question.result().message))
+            except WireError as error:
+                self.diagnostics.reject(error, self._dump_rules.srv_name)
+        elif question is not None and time.monotonic() - self._asked_at > QUESTION_TIMEOUT_S:
+            self._question = None
+            self.diagnostics.count("rule_model_questions_unanswered")
+            self._question_due = self.replica.unanswered()
+        if self._question is None and self._question_due and self._dump_rules.service_is_ready():
+            self._question, self._question_due, self._asked_at = self._dump_rules.call_async(Trigger.Request()), False, time.monotonic()
+            self.diagnostics.count("rule_model_questions")
+
+    def _take(self, intake: Intake) -> None:
+        for error in intake.rejected:
+            self.diagnostics.reject(error, self._rules_topic)
+        self._question_due |= intake.ask
+        snapshot = intake.adopted
+        if snapshot is not None:
+            if self.diagnostics.values.get("rules_session") != snapshot.session:
+                self.get_logger().info(f"rule sets from rule model session {snapshot.session} (its dump_rules answered for it), "
+                                       f"version {snapshot.version}: {len(snapshot.model)} rules")
+                self.diagnostics.values["rules_session"] = snapshot.session
+            self.diagnostics.count("rule_snapshots_adopted")
+            self.env.post(lambda: self.agent is not None and self.agent.set_world_model(snapshot.model))
 
     def _on_save(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         out = self.params["checkpoint_out"]
@@ -187,12 +234,13 @@ class PolicyNode(Node):
     def publish_status(self) -> None:
         if not self.context.ok():  # the final status of a shutdown has nowhere to go
             return
-        agent = self.agent
+        agent, current = self.agent, self.replica.current
         returns = [] if agent is None else [float(r) for r in agent.episodes.returns[-RETURN_WINDOW:]]
         self._status.publish(String(data=PolicyStatus(
             self._mode(), self.params["env_id"], self._real_steps(), int(agent.imagined_steps) if agent else 0,
             int(agent.update_transitions) if agent else 0, len(agent.episodes.returns) if agent else 0,
-            float(np.mean(returns)) if returns else None, self.rules_version, self.rules_session, self.novelty_seen,
+            float(np.mean(returns)) if returns else None,
+            None if current is None else current.version, self.replica.binding.session, self.novelty_seen,
         ).to_wire()))
 
     def close(self) -> None:

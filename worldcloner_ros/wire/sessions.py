@@ -1,5 +1,6 @@
 """Who is speaking on a stream, and whether what they say is new: sessions (one random id per
-node process run) and their sequence numbers.
+node process run) and their sequence numbers or versions. Nothing here knows about ROS or
+about the payloads: any receiver of a sequenced or versioned stream can use it.
 
 :class:`SequenceGuard` is rule_model_node's view of the transition stream, which several
 env_node runs may feed (one session each): per session the next seq must fall within
@@ -7,8 +8,11 @@ env_node runs may feed (one session each): per session the next seq must fall wi
 unless ``confirm`` consecutive batches continue it (then the receiver, not the sender, fell
 behind). The table of sessions is bounded (the least recently heard one is evicted) and a
 session silent for ``expiry_s`` is forgotten, so forged session ids can neither grow it nor
-pin a stale one. Nothing here knows about ROS or about the payloads: any receiver of a
-sequenced stream can use it.
+pin a stale one.
+
+:class:`SessionBinding` is policy_node's view of the rule sets: one source session at a time,
+increasing versions, and another session bound only on the word of an authority the receiver
+asks itself.
 """
 
 from __future__ import annotations
@@ -103,3 +107,66 @@ class SequenceGuard:
         for session in [s for s, source in self._sources.items() if now - source.heard_at > self.expiry_s]:
             del self._sources[session]
             self.counts[f"{self._source}_sessions_expired"] += 1
+
+
+#: Sessions that may wait for the authority's word at once; more are rejected outright.
+MAX_UNVERIFIED = 16
+
+
+class Offer(str, Enum):
+    ACCEPT = "accept"  # the bound session, a newer version: take it
+    STALE = "stale"  # the bound session, not newer (a replay): reject it
+    VERIFY = "verify"  # another session: ask the authority whether it now speaks
+    FOREIGN = "foreign"  # too many sessions already wait for the authority: reject it
+
+
+class SessionBinding:
+    """Accept a stream from one source session at a time, in increasing versions.
+
+    Another session is bound only on the word of an authority the receiver asks itself (for
+    the rule set: rule_model_node's dump_rules service), never because a topic message claims
+    it: a restarted source is taken up after one question, a forged session is refuted by the
+    answer. Every session seen since a question was sent is judged by the next answer, so
+    one arriving while a question is in flight is never judged by an older answer.
+    """
+
+    def __init__(self, max_unverified: int = MAX_UNVERIFIED) -> None:
+        self.session: str | None = None
+        self.version: int | None = None
+        self.max_unverified = max_unverified
+        self._waiting: set[str] = set()  # seen since the last question was sent
+        self._asked: set[str] | None = None  # what the question in flight covers
+
+    def offer(self, session: str, version: int) -> Offer:
+        if session == self.session:
+            return Offer.STALE if self.version is not None and version <= self.version else Offer.ACCEPT
+        if session not in self._waiting and len(self._waiting) >= self.max_unverified:
+            return Offer.FOREIGN
+        self._waiting.add(session)
+        return Offer.VERIFY
+
+    def adopt(self, version: int) -> None:
+        """A message of the bound session at ``version`` was taken."""
+        self.version = version
+
+    def question(self) -> bool:
+        """True when a question to the authority is due now (sessions wait, none in flight)."""
+        if self._asked is not None or not self._waiting:
+            return False
+        self._asked, self._waiting = self._waiting, set()
+        return True
+
+    def answer(self, session: str) -> list[str]:
+        """The authority speaks for ``session``: bind it (a new one starts with no version);
+        returns the asked sessions it refuted."""
+        refuted = sorted((self._asked or set()) - {session})
+        if session != self.session:
+            self.session, self.version = session, None
+        self._asked = None
+        self._waiting.discard(session)
+        return refuted
+
+    def abandon(self) -> None:
+        """The question got no answer: its sessions wait for the next one."""
+        self._waiting |= self._asked or set()
+        self._asked = None
