@@ -29,7 +29,7 @@ TINY = dict(pretrain_cap=256, pre_steps=128, post_steps=256)
 
 
 def _protocol(novelty: str, num_envs: int = 2) -> DreamerProtocol:
-    spec = table1.RunSpec(novelty, dreamer.SETTING, 0, TINY["pre_steps"], TINY["post_steps"])
+    spec = table1.RunSpec(novelty, "dreamer", 0, TINY["pre_steps"], TINY["post_steps"])
     return DreamerProtocol(spec, DreamerConfig(num_envs=num_envs, pretrain_cap=TINY["pretrain_cap"], checkpoint_every=64),
                            target=2.0, log=lambda line: None)
 
@@ -124,6 +124,8 @@ def test_bad_configs_are_clear_errors():
         DreamerConfig(num_envs=3, checkpoint_every=1000)
     with pytest.raises(ValueError, match="setting must be 'dreamer'"):
         DreamerProtocol(table1.RunSpec("LavaHurts", "ppo", 0), DreamerConfig())
+    with pytest.raises(ValueError, match="dreamer_v2 run's setting must be 'dreamer_v2'"):
+        DreamerProtocol(table1.RunSpec("LavaHurts", "dreamer", 0), DreamerConfig(algo="dreamer_v2"))
     with pytest.raises(RuntimeError, match="no Dreamer run is active"):
         dreamer.make_env()
 

@@ -38,8 +38,8 @@ from worldcloner_ros.experiments.settings import PRETRAIN_TARGETS, PRETRAIN_WIND
 from worldcloner_ros.experiments.table1 import DEFAULT_PRE_STEPS, RunSpec
 from worldcloner_ros.metrics import EpisodeLog, UpdateTimeline
 
-#: Table 1 row name of the Dreamer runs (results/runs/<novelty>/dreamer/seed<k>.json).
-SETTING = "dreamer"
+#: Table 1 row name of each SheepRL algorithm's runs (results/runs/<novelty>/<setting>/seed<k>.json).
+SETTINGS: dict[str, str] = {"dreamer_v3": "dreamer", "dreamer_v2": "dreamer_v2"}
 #: The observation key SheepRL's encoder and decoder read.
 VIEW_KEY = "view"
 VIEW_SHAPE = (7, 7, 3)
@@ -88,8 +88,8 @@ class DreamerConfig:
     checkpoint_every: int = 4096
 
     def __post_init__(self) -> None:
-        if self.algo not in ("dreamer_v3", "dreamer_v2"):
-            raise ValueError(f"algo must be 'dreamer_v3' or 'dreamer_v2', got {self.algo!r}")
+        if self.algo not in SETTINGS:
+            raise ValueError(f"algo must be one of {sorted(SETTINGS)}, got {self.algo!r}")
         for name in ("num_envs", "pretrain_cap", "batch_size", "sequence_length", "horizon", "dense_units", "mlp_layers",
                      "recurrent_state_size", "stochastic_size", "discrete_size", "buffer_size", "checkpoint_every"):
             value = getattr(self, name)
@@ -99,6 +99,11 @@ class DreamerConfig:
             raise ValueError(f"replay_ratio must be > 0, got {self.replay_ratio!r}")
         if self.checkpoint_every % self.num_envs:
             raise ValueError(f"checkpoint_every ({self.checkpoint_every}) must be a multiple of num_envs ({self.num_envs})")
+
+    @property
+    def setting(self) -> str:
+        """The Table 1 row of this algorithm's runs."""
+        return SETTINGS[self.algo]
 
     @property
     def update_transitions_per_gradient_step(self) -> int:
@@ -148,8 +153,8 @@ class DreamerProtocol:
 
     def __init__(self, spec: RunSpec, config: DreamerConfig, target: float | None = None, window: int = PRETRAIN_WINDOW,
                  log: Callable[[str], None] = print) -> None:
-        if spec.setting != SETTING:
-            raise ValueError(f"a Dreamer run's setting must be {SETTING!r}, got {spec.setting!r}")
+        if spec.setting != config.setting:
+            raise ValueError(f"a {config.algo} run's setting must be {config.setting!r}, got {spec.setting!r}")
         env_id(spec.novelty)
         self.spec, self.config = spec, config
         self.target = PRETRAIN_TARGETS[spec.novelty] if target is None else target

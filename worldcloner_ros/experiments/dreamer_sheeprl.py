@@ -32,7 +32,7 @@ from sheeprl.cli import check_configs, resume_from_checkpoint, run_algorithm
 from sheeprl.utils.callback import CheckpointCallback
 from sheeprl.utils.utils import dotdict
 
-from worldcloner_ros.experiments.dreamer import SETTING, VIEW_KEY, DreamerConfig, DreamerProtocol, RunFinished, activate, active
+from worldcloner_ros.experiments.dreamer import VIEW_KEY, DreamerConfig, DreamerProtocol, RunFinished, activate, active
 from worldcloner_ros.experiments.provenance import provenance
 from worldcloner_ros.experiments.settings import NOVELTIES, env_id
 from worldcloner_ros.experiments.table1 import DEFAULT_POST_STEPS, DEFAULT_PRE_STEPS, RunSpec
@@ -42,6 +42,23 @@ PROTOCOL_KEY = "worldcloner_protocol"
 #: Table 1's post-novelty caps (the PPO / WorldCloner runs' ``--post-steps``).
 POST_STEPS: dict[str, int] = {"DoorKeyChange": 1_000_000, "LavaProof": DEFAULT_POST_STEPS, "LavaHurts": DEFAULT_POST_STEPS}
 _CKPT = re.compile(r"ckpt_(\d+)_0\.ckpt$")
+#: Command-line help of each DreamerConfig field.
+OPTION_HELP: dict[str, str] = {
+    "num_envs": "env copies SheepRL steps together",
+    "pretrain_cap": "real steps after which pretraining ends even below PPO's target",
+    "replay_ratio": "gradient steps per real env step (train ratio = this x batch x sequence)",
+    "batch_size": "replayed sequences per gradient step",
+    "sequence_length": "steps per replayed sequence",
+    "horizon": "imagined steps per replayed state for the actor-critic",
+    "dense_units": "width of every MLP",
+    "mlp_layers": "layers of every MLP",
+    "recurrent_state_size": "recurrent state (and its hidden layers) width",
+    "stochastic_size": "categorical latents",
+    "discrete_size": "classes per categorical latent",
+    "learning_starts": "random-action steps before training starts",
+    "buffer_size": "replay buffer capacity (real steps)",
+    "checkpoint_every": "real steps between SheepRL checkpoints (the resume points)",
+}
 
 
 class ProtocolCheckpoint(CheckpointCallback):
@@ -177,7 +194,7 @@ def _commit(path: Path, summary: bool) -> None:
         write_summary(results)
         files += [str(results / name) for name in ("table1.json", "table1.md", "table1_compact.md", "figures")]
     subprocess.run(["git", "add", "--", *files], cwd=root, check=True)
-    message = f"results: {path.parent.parent.name} {SETTING} {path.stem} (Dreamer baseline, scripts/reproduce_dreamer)"
+    message = f"results: {path.parent.parent.name} {path.parent.name} {path.stem} (Dreamer baseline, scripts/reproduce_dreamer)"
     subprocess.run(["git", "commit", "-q", "-m", message, "--", *files], cwd=root, check=True)  # only these paths
 
 
@@ -192,10 +209,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--algo", choices=["dreamer_v3", "dreamer_v2"], default=defaults.algo, help="SheepRL algorithm (default %(default)s)")
     parser.add_argument("--pre-steps", type=int, default=DEFAULT_PRE_STEPS, help="deployed real steps before injection (default %(default)s)")
     parser.add_argument("--post-steps", type=int, default=None, help="post-novelty cap (default: Table 1's, 1M DoorKeyChange, 200k lava)")
-    for name in ("num_envs", "pretrain_cap", "replay_ratio", "batch_size", "sequence_length", "horizon", "dense_units", "mlp_layers",
-                 "recurrent_state_size", "stochastic_size", "discrete_size", "learning_starts", "buffer_size", "checkpoint_every"):
+    for name, text in OPTION_HELP.items():
         default = getattr(defaults, name)
-        parser.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default, help=f"(default {default})")
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default, help=f"{text} (default {default})")
     parser.add_argument("--results", type=Path, default=Path("results"), help="results directory (default results/)")
     parser.add_argument("--work", type=Path, default=Path("runs/dreamer"), help="SheepRL checkpoints and buffers (default runs/dreamer/)")
     parser.add_argument("--commit", action="store_true", help="git-commit each finished run with the rebuilt Table 1 summary")
@@ -205,7 +221,7 @@ def main(argv: list[str] | None = None) -> None:
     config = DreamerConfig(algo=args.algo, **fields)
     for seed in args.seeds:
         for novelty in args.novelty:
-            spec = RunSpec(novelty, SETTING, seed, args.pre_steps, args.post_steps or POST_STEPS[novelty])
+            spec = RunSpec(novelty, config.setting, seed, args.pre_steps, args.post_steps or POST_STEPS[novelty])
             written = run_one(spec, config, args.work, args.results / "runs", args.keep_work)
             if written is not None:
                 print(f"[dreamer] wrote {written}", flush=True)

@@ -33,8 +33,9 @@ DEFAULT_PRE_STEPS = 20_480
 DEFAULT_POST_STEPS = 200_000
 RANDOM_EPISODES = 200
 #: Table 1 rows in the paper's order; our settings map onto the paper's method names
-#: (``dreamer``: SheepRL's DreamerV3 or V2, ``scripts/reproduce_dreamer``, beside the paper's DreamerV2).
-ROWS: tuple[tuple[str, str], ...] = (("ppo", "PPO"), ("dreamer", "DreamerV2"), ("paper", "WorldCloner"), ("best", "WorldCloner"))
+#: (``dreamer`` / ``dreamer_v2``: SheepRL's DreamerV3 / V2, ``scripts/reproduce_dreamer``, beside the paper's DreamerV2).
+ROWS: tuple[tuple[str, str], ...] = (("ppo", "PPO"), ("dreamer", "DreamerV2"), ("dreamer_v2", "DreamerV2"), ("paper", "WorldCloner"),
+                                     ("best", "WorldCloner"))
 METRIC_KEYS = ("adaptive_efficiency", "adaptive_efficiency_paper_asymptote", "gap_normalised_efficiency",
                "gap_normalised_efficiency_paper_asymptote", "update_efficiency_paper_asymptote", "pre_novelty", "asymptotic", "asymptotic_vs_random",
                "update_efficiency", "gap_normalised_update_efficiency", "detection_delay", "false_detections",
