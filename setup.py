@@ -29,6 +29,7 @@ setup(
             f"env_node = {PACKAGE}.nodes.env_node:main",
             f"rule_model_node = {PACKAGE}.nodes.rule_model_node:main",
             f"policy_node = {PACKAGE}.nodes.policy_node:main",
+            f"recorder_node = {PACKAGE}.nodes.recorder_node:main",
         ],
     },
 )

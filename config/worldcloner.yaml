@@ -1,4 +1,4 @@
-# Parameters of the three worldcloner_ros nodes (ros2 run ... --ros-args --params-file <this>,
+# Parameters of the worldcloner_ros nodes (ros2 run ... --ros-args --params-file <this>,
 # or the launch file's default). Every parameter is described by `ros2 param describe`; the
 # values here are the nodes' own defaults, shown so they are easy to change.
 /worldcloner/env:
@@ -40,4 +40,13 @@
     max_resends: 5
     ready_timeout_s: 60.0
     status_period_s: 1.0
+    diagnostics_period_s: 1.0
+
+/worldcloner/recorder:       # recorder_node (launch record:=true; scripts/run starts it)
+  ros__parameters:
+    bag: ""                   # new bag directory; empty: $ROS_HOME/worldcloner/bags/<date-time>
+    max_bytes: 1073741824     # stop (file closed, valid; WARN) before the .mcap passes this
+    compression: zstd         # zstd | lz4 | none (MCAP chunk compression)
+    discovery_period_s: 1.0
+    parameters_of: [env, rule_model, policy]  # their parameters go into the bag (replay)
     diagnostics_period_s: 1.0

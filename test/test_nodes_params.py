@@ -10,14 +10,15 @@ import pytest
 import yaml
 from std_srvs.srv import Trigger
 
-from worldcloner_ros.nodes import env_node, policy_node, rule_model_node
+from worldcloner_ros.nodes import env_node, policy_node, recorder_node, rule_model_node
 from worldcloner_ros.wire import names
 from worldcloner_ros.wire.messages import EnvReset, NoveltyInjection
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "worldcloner.yaml"
 NODES = {f"{names.NAMESPACE}/{names.ENV_NODE}": env_node.PARAMS,
          f"{names.NAMESPACE}/{names.RULE_MODEL_NODE}": rule_model_node.PARAMS,
-         f"{names.NAMESPACE}/{names.POLICY_NODE}": policy_node.PARAMS}
+         f"{names.NAMESPACE}/{names.POLICY_NODE}": policy_node.PARAMS,
+         f"{names.NAMESPACE}/{names.RECORDER_NODE}": recorder_node.PARAMS}
 
 
 def test_every_parameter_has_a_description_and_a_unique_name() -> None:

@@ -22,6 +22,8 @@ import numpy as np
 
 from worldcloner_ros.envs import NUM_ACTIONS, NovGridBatch
 from worldcloner_ros.experiments.provenance import provenance
+from worldcloner_ros.wire import names
+from worldcloner_ros.wire.recording import read_bag
 
 DEFAULT_ENV = "NovGrid-DoorKeyChange-8x8-v0"
 #: Up to 256 copies: the per-message cost is fixed, so the ratio falls as batches grow.
@@ -63,7 +65,10 @@ def bench_in_process(env_id: str, num_envs: int, batches: int, seed: int) -> dic
 RosBench = Callable[[str, int, int, int], dict[str, float]]
 
 
-def run_bench(env_id: str, copies: Sequence[int], batches: int, seed: int, bench_ros: RosBench) -> dict[str, Any]:
+def run_bench(env_id: str, copies: Sequence[int], batches: int, seed: int, bench_ros: RosBench,
+              bench_recorded: RosBench | None = None) -> dict[str, Any]:
+    """Every row: in-process, through ROS, and (``bench_recorded``) through ROS while a
+    recorder_node records every topic."""
     rows = []
     for n in copies:
         # in-process before and after the ROS run, the faster one kept: on a loaded machine a
@@ -71,7 +76,13 @@ def run_bench(env_id: str, copies: Sequence[int], batches: int, seed: int, bench
         before = bench_in_process(env_id, n, batches, seed)
         ros = bench_ros(env_id, n, batches, seed)
         local = max(before, bench_in_process(env_id, n, batches, seed), key=lambda r: r["steps_per_s"])
-        rows.append({"num_envs": n, "in_process": local, "ros": ros, "ratio": local["steps_per_s"] / ros["steps_per_s"]})
+        row = {"num_envs": n, "in_process": local, "ros": ros,
+               "ratio": local["steps_per_s"] / ros["steps_per_s"]}
+        if bench_recorded is not None:
+            recorded = bench_recorded(env_id, n, batches, seed)
+            slowdown = ros["steps_per_s"] / recorded["steps_per_s"]
+            row.update(ros_recorded=recorded, record_slowdown=slowdown)
+        rows.append(row)
     result = {"env_id": env_id, "batches": batches, "seed": seed, "rows": rows,
               "targets": {"ros_steps_per_s": TARGET_STEPS_PER_S, "ratio_at_most": TARGET_RATIO}, **provenance()}
     result["machine"]["load_average_1_5_15"] = [round(v, 2) for v in os.getloadavg()]
@@ -85,10 +96,44 @@ def format_table(result: dict[str, Any]) -> str:
         local, ros = row["in_process"], row["ros"]
         lines.append(f"{row['num_envs']:>6} {local['steps_per_s']:>12,.0f} {ros['steps_per_s']:>12,.0f} {row['ratio']:>5.1f}x "
                      f"{ros['p50_ms']:>10.2f} {ros['p99_ms']:>10.2f} {local['p50_ms']:>12.3f}")
+    lines += recording_lines(result)
     best = max(result["rows"], key=lambda r: r["ros"]["steps_per_s"])
     lines.append(f"targets: >= {TARGET_STEPS_PER_S:,} steps/s through ROS batched (best: {best['ros']['steps_per_s']:,.0f} at {best['num_envs']} copies), "
                  f"within {TARGET_RATIO:.0f}x of in-process (at {best['num_envs']} copies: {best['ratio']:.1f}x)")
     return "\n".join(lines)
+
+
+_TRANSITIONS, _ACTIONS = (f"{names.NAMESPACE}/{t}" for t in (names.TRANSITIONS, names.ACTIONS))
+
+
+def recorded_stream(bag: Path) -> dict[str, int]:
+    """Lockstep messages the recorder wrote: transition batches of the timed steps (seq past
+    the warm-up: discovery may match env_node's writer with the recorder a few batches after
+    the driver starts, which the main job waits for and this benchmark does not) and actions."""
+    seqs = [json.loads(m.message.data)["seq"] for m in read_bag(bag, [_TRANSITIONS])]
+    actions = sum(1 for _ in read_bag(bag, [_ACTIONS]))
+    return {"recorded_timed_transitions": sum(seq > WARMUP_BATCHES for seq in seqs),
+            "recorded_transitions": len(seqs), "recorded_actions": actions}
+
+
+def recording_lines(result: dict[str, Any]) -> list[str]:
+    """The rows' rates with a recorder_node recording, and what it recorded of the stream."""
+    rows = [r for r in result["rows"] if "ros_recorded" in r]
+    if not rows:
+        return []
+    lines = ["with recorder_node recording every topic (same driver, fresh env_node):",
+             f"{'copies':>6} {'through ROS':>12} {'recording':>12} {'slowdown':>8} "
+             f"{'rec p50 ms':>10} "
+             f"{'timed batches recorded':>22} {'all batches rec.':>16} {'actions rec./sent':>17}"]
+    for row in rows:
+        rec = row["ros_recorded"]
+        timed = f"{rec['recorded_timed_transitions']}/{result['batches']}"
+        actions = f"{rec['recorded_actions']}/{rec.get('action_batches_published', 0)}"
+        lines.append(f"{row['num_envs']:>6} {row['ros']['steps_per_s']:>12,.0f} "
+                     f"{rec['steps_per_s']:>12,.0f} "
+                     f"{row['record_slowdown']:>7.2f}x {rec['p50_ms']:>10.2f} {timed:>22} "
+                     f"{rec['recorded_transitions']:>16} {actions:>17}")
+    return lines
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -97,6 +142,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--copies", type=int, nargs="+", default=list(DEFAULT_COPIES), help="numbers of env copies to measure (default 1 8 32 64 128 256)")
     parser.add_argument("--batches", type=int, default=DEFAULT_BATCHES, help=f"timed lockstep batches per measurement (default {DEFAULT_BATCHES})")
     parser.add_argument("--seed", type=int, default=0, help="env and action seed")
+    parser.add_argument("--record", action="store_true",
+                        help="also time each row while recorder_node records (slowdown, kept)")
     parser.add_argument("--out", type=Path, default=Path("results/bench_ros.json"), help="results JSON (default results/bench_ros.json)")
     args = parser.parse_args(argv)
     if args.batches < 1 or any(n < 1 for n in args.copies):

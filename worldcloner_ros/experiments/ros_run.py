@@ -15,12 +15,14 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import yaml
 
 from worldcloner_ros.agent.lifecycle import META_FILE, RULES_FILE
 from worldcloner_ros.experiments.provenance import provenance
 from worldcloner_ros.experiments.settings import NOVELTIES, SETTINGS, env_id, shipped_checkpoint
 from worldcloner_ros.metrics import EpisodeLog, adaptive_efficiency, asymptotic_performance, moving_average, pre_novelty_performance
 from worldcloner_ros.wire.messages import EpisodeSummary, NoveltyEventMessage, NoveltyInjection, PolicyStatus
+from worldcloner_ros.wire.recording import FULL_KEY, METADATA_FILE, MIN_MAX_BYTES, mcap_file
 from worldcloner_ros.wire.rule_server import MODE_SUFFIX
 
 DEFAULT_NOVELTY = "LavaHurts"  # detected in ~20 steps, adapted in ~1E5 (fits 10 minutes here)
@@ -37,6 +39,9 @@ STALL_S = 120.0
 #: Progress bar refresh on a terminal / into a log file (seconds).
 PROGRESS_TTY_S, PROGRESS_LOG_S = 0.5, 10.0
 RESULTS_FILE = "results.json"
+#: The run's bag directory (recorder_node) under the results directory.
+RECORDING_DIR = "recording"
+DEFAULT_RECORD_MAX_MB = 1024
 PLOT_FILE = "returns.png"
 
 
@@ -73,7 +78,9 @@ def node_specs(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
     for stale in (state, state.with_name(state.name + MODE_SUFFIX)):
         stale.unlink(missing_ok=True)
     env = env_id(args.novelty)
-    return [
+    bag = {"bag": str(args.out / RECORDING_DIR), "max_bytes": args.record_max_mb << 20}
+    recorder = [("recorder_node", bag)]
+    return recorder * args.record + [
         ("env_node", {"env_id": env, "num_envs": args.num_envs, "seed": args.seed}),
         ("rule_model_node", {"env_id": env, "rules_file": str(args.checkpoint / RULES_FILE), "state_file": str(state),
                              "generalise_novelty": SETTINGS[args.setting].generalise_novelty}),
@@ -125,8 +132,22 @@ def summary(args: argparse.Namespace, record: RunRecord, event: NoveltyEventMess
         "real_steps_to_adapt": adaptive_efficiency(post, injected) if len(post) else None,
         "final_return": float(np.mean(post.returns[-FINAL_EPISODES:])) if len(post) else None,
         "policy_status": {} if record.status is None else record.status.body(),
+        "recording": recording_summary(args.out / RECORDING_DIR) if args.record else None,
         "episodes": record.episodes.to_json(), "wall_s": round(wall_s, 1), "exit_codes": exit_codes, **provenance(),
     }
+
+
+def recording_summary(bag: Path) -> dict[str, Any]:
+    """What the recorder wrote (from the bag's metadata.yaml once it closed the bag)."""
+    meta = bag / METADATA_FILE
+    if not meta.is_file():
+        return {"bag": str(bag), "closed": False}
+    info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+    topics = info["topics_with_message_count"]
+    return {"bag": str(bag), "closed": True, "messages": info["message_count"],
+            "bytes": mcap_file(bag).stat().st_size,
+            "topics": {t["topic_metadata"]["name"]: t["message_count"] for t in topics},
+            "full": info["custom_data"].get(FULL_KEY)}
 
 
 def plot(record: RunRecord, result: dict[str, Any], out: Path) -> Path:
@@ -169,7 +190,21 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
         f"[summary] final return            {fmt(result['final_return'], '.3f')} (last {FINAL_EPISODES} episodes)",
         f"[summary] imagined steps          {status.get('imagined_steps')}, policy-update transitions {status.get('policy_update_transitions')}",
         f"[summary] node exit codes         {result['exit_codes']}",
-    ]
+    ] + recording_lines(result["recording"])
+
+
+def recording_lines(recording: dict[str, Any] | None) -> list[str]:
+    if recording is None:
+        return ["[summary] recording               off (--no-record)"]
+    if not recording["closed"]:
+        return [f"[summary] recording               {recording['bag']} was not closed "
+                "(see logs/recorder_node.log)"]
+    lines = [f"[summary] recording               {recording['messages']:,} messages, "
+             f"{recording['bytes'] / 1e6:.1f} MB "
+             f"in {recording['bag']} (ros2 bag info, Foxglove, scripts/replay {recording['bag']})"]
+    if recording["full"]:
+        lines.append(f"[summary] recording               {recording['full']}")
+    return lines
 
 
 def _relative(path: Path) -> Path:
@@ -191,13 +226,23 @@ def parse_args(argv: list[str] | None, description: str) -> argparse.Namespace:
     parser.add_argument("--adapt-steps", type=int, default=DEFAULT_ADAPT_STEPS, help=f"env steps of adaptation after it (default {DEFAULT_ADAPT_STEPS})")
     parser.add_argument("--seed", type=int, default=0, help="env and policy seed")
     parser.add_argument("--time-limit-s", type=float, default=DEFAULT_TIME_LIMIT_S, help=f"stop and summarise after this long (default {DEFAULT_TIME_LIMIT_S:.0f})")
+    parser.add_argument("--no-record", dest="record", action="store_false",
+                        help="do not record the run (default: recorder_node writes "
+                        f"<out>/{RECORDING_DIR}, a rosbag2 MCAP bag)")
+    parser.add_argument("--record-max-mb", type=int, default=DEFAULT_RECORD_MAX_MB,
+                        help="recording stops (file closed, valid) before it passes this size "
+                        f"(default {DEFAULT_RECORD_MAX_MB})")
     parser.add_argument("--out", type=Path, default=Path("results/run"), help="results directory (default results/run)")
     args = parser.parse_args(argv)
     if args.num_envs < 1 or args.pre_steps < 0 or args.adapt_steps < 1:
         parser.error("--num-envs and --adapt-steps must be >= 1, --pre-steps >= 0")
+    if args.record and args.record_max_mb << 20 < MIN_MAX_BYTES:
+        smallest = -(-MIN_MAX_BYTES >> 20)
+        parser.error(f"--record-max-mb must leave room for a chunk and summary (>= {smallest})")
     args.checkpoint = _relative(args.checkpoint if args.checkpoint is not None else shipped_checkpoint(args.novelty))
     if not (args.checkpoint / META_FILE).is_file():
         parser.error(f"no pretrained checkpoint in {args.checkpoint}: run scripts/pretrain --novelty {args.novelty} first")
     args.out.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(args.out / "checkpoint", ignore_errors=True)
+    shutil.rmtree(args.out / RECORDING_DIR, ignore_errors=True)  # a run writes a new bag
     return args

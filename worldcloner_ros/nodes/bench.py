@@ -8,12 +8,16 @@ process drives env_node (loopback discovery, private domain id).
 from __future__ import annotations
 
 import tempfile
+import time
+from typing import Any
 from pathlib import Path
 
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from worldcloner_ros.experiments import bench_ros as bench
+from worldcloner_ros.nodes.recorder_node import RecorderWatch
 from worldcloner_ros.nodes.ros_batch_env import RosBatchEnv
 from worldcloner_ros.wire import names
 from worldcloner_ros.wire.launcher import NodeProcess, private_domain_id
@@ -35,29 +39,63 @@ class BenchNode(Node):
         self.destroy_node()
 
 
-def bench_through_ros(env_id: str, num_envs: int, batches: int, seed: int, log_dir: Path) -> dict[str, float]:
-    """Start env_node with ``num_envs`` copies and time a RosBatchEnv driving it."""
-    domain = private_domain_id(f"bench_ros/{num_envs}")
+def bench_through_ros(env_id: str, num_envs: int, batches: int, seed: int, log_dir: Path,
+                      record: bool = False) -> dict[str, float]:
+    """Start env_node with ``num_envs`` copies and time a RosBatchEnv driving it; with
+    ``record``, a recorder_node records every topic meanwhile (what it recorded of the lockstep
+    stream is returned beside the timings)."""
+    domain = private_domain_id(f"bench_ros/{num_envs}/{record}")
+    bag = log_dir / f"bag_{num_envs}"
+    recorder = None
+    if record:
+        recorder = NodeProcess("recorder_node", {"bag": str(bag)}, domain, log_dir).start()
     env_node = NodeProcess("env_node", {"env_id": env_id, "num_envs": num_envs, "seed": seed, "render_rate_hz": 0.0}, domain, log_dir).start()
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     node = BenchNode(context, env_id)
     try:
         node.env.reset()
+        if recorder is not None:
+            _wait_for_recorder(node, recorder)
         result = bench.timed(node.env.step, num_envs, batches, seed)
         result.update({k: int(v) for k, v in node.env.counts.items()})
-        return result
     finally:
         node.close()
         rclpy.try_shutdown(context=context)
         env_node.stop()
+        if recorder is not None:
+            recorder.stop()
+    if recorder is not None:
+        result.update(bench.recorded_stream(bag))
+    return result
+
+
+def _wait_for_recorder(node: BenchNode, recorder: NodeProcess) -> None:
+    """Until the recorder reports its reader of the transitions matched with env_node's writer."""
+    watch = RecorderWatch(node)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    try:
+        while not watch.matched(names.TRANSITIONS):
+            if not recorder.alive or time.monotonic() > deadline:
+                raise RuntimeError("recorder_node did not match env_node's transitions; "
+                                   f"see {recorder.log_path}")
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
 
 
 def main(argv: list[str] | None = None) -> None:
     args = bench.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_ros_") as logs:
+        def recorded(*spec: Any) -> dict[str, float]:
+            return bench_through_ros(*spec, log_dir=Path(logs), record=True)
+
         result = bench.run_bench(args.env_id, args.copies, args.batches, args.seed,
-                                 lambda *spec: bench_through_ros(*spec, log_dir=Path(logs)))
+                                 lambda *spec: bench_through_ros(*spec, log_dir=Path(logs)),
+                                 recorded if args.record else None)
     bench.report(result, args.out)
 
 

@@ -28,6 +28,7 @@ from worldcloner_ros.experiments import ros_run
 from worldcloner_ros.experiments.ros_run import RunRecord
 from worldcloner_ros.experiments.settings import SETTINGS, env_id
 from worldcloner_ros.nodes import qos
+from worldcloner_ros.nodes.recorder_node import RecorderWatch
 from worldcloner_ros.wire import names
 from worldcloner_ros.wire.codec import WireError
 from worldcloner_ros.wire.launcher import NodeProcess, private_domain_id
@@ -47,6 +48,7 @@ class MainJobNode(Node):
         self._subscribe(EpisodeSummary, names.EPISODES, qos.EPISODES, self.record.add_episode)
         self._subscribe(NoveltyEventMessage, names.NOVELTY, qos.NOVELTY, self.record.events.append)
         self._subscribe(PolicyStatus, names.POLICY_STATUS, qos.POLICY_STATUS, self.record.set_status)
+        self.recorder = RecorderWatch(self)
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self)
 
@@ -133,6 +135,10 @@ def run(args: argparse.Namespace) -> int:
     event, failure = None, None
     try:
         for executable, params in ros_run.node_specs(args):
+            if executable == "policy_node" and args.record:  # record the stream from batch 1
+                job.spin_until(lambda: job.recorder.matched(names.TRANSITIONS),
+                               "recorder_node to match env_node's transitions",
+                               start + args.time_limit_s)
             job.procs.append(NodeProcess(executable, params, domain, logs).start())
         event = scenario(job, args, start + args.time_limit_s)
     except (RuntimeError, TimeoutError, KeyboardInterrupt) as error:

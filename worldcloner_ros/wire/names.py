@@ -8,6 +8,7 @@ NAMESPACE = "/worldcloner"
 ENV_NODE = "env"
 RULE_MODEL_NODE = "rule_model"
 POLICY_NODE = "policy"
+RECORDER_NODE = "recorder"
 
 TRANSITIONS = "env/transitions"
 ACTIONS = "policy/actions"
