@@ -4,6 +4,7 @@ replanning, the state cap, and models that cover little or nothing."""
 from __future__ import annotations
 
 from collections import deque
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -28,8 +29,10 @@ ALL_ACTIONS = tuple(range(NUM_ACTIONS))
 NO_DROP = (0, 1, 2, 3, 5)
 
 
-def true_graph(env_id: str, seed: int, injected: bool, actions: tuple[int, ...] = ALL_ACTIONS) -> tuple[FastCopy, list[tuple[np.ndarray, int, np.ndarray, Outcome]]]:
-    """Every transition by ``actions`` reachable from the episode start (any start direction)."""
+def true_graph(env_id: str, seed: int, injected: bool, actions: tuple[int, ...] = ALL_ACTIONS,
+               keep: Callable[[tuple[int, ...]], bool] = lambda state: True) -> tuple[FastCopy, list[tuple[np.ndarray, int, np.ndarray, Outcome]]]:
+    """Every transition by ``actions`` reachable from the episode start (any start direction),
+    through states ``keep`` accepts (the transitions out of them are all included)."""
     copy = FastCopy(ENV_IDS[env_id]())
     copy.reset(seed=seed)
     dynamics = copy.env.POST_NOVELTY if injected else copy.env.PRE_NOVELTY
@@ -44,7 +47,7 @@ def true_graph(env_id: str, seed: int, injected: bool, actions: tuple[int, ...] 
             reward, terminated, _ = copy.step(action, dynamics)
             nxt = tuple(copy.state)
             out.append((np.array(state), action, np.array(nxt), Outcome(terminated, terminated and reward > 0)))
-            if not terminated and nxt not in seen:
+            if not terminated and nxt not in seen and keep(nxt):
                 seen.add(nxt)
                 queue.append(nxt)
     copy.load_state(list(starts[0]))  # back at the episode start

@@ -269,3 +269,19 @@ def test_save_is_atomic_and_world_readable(tmp_path) -> None:
     os.umask(umask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask, "created like any file the user writes (not mkstemp's 0600)"
     assert [p.name for p in path.parent.iterdir()] == ["rules.json"], "no temp file left behind"
+
+
+def test_predict_nearest_guesses_by_the_aabi_that_would_grow_least() -> None:
+    """Forward moves right along row 1; at (0, 4) a point rule says forward does nothing.
+    (8, 1) is nearest the "moves" AABI, (0, 5) the "nothing" point; a turn has no rule."""
+    model = RuleModel(POSE)
+    for x in range(1, 6):
+        model.update(pose(x, 1), FORWARD, pose(x + 1, 1), NOTHING)
+    model.update(pose(0, 4), FORWARD, pose(0, 4), NOTHING)
+    states = np.stack([pose(8, 1), pose(0, 5), pose(8, 1)])
+    assert not model.predict_batch(states, np.array([FORWARD, FORWARD, LEFT])).covered.any()
+    guess = model.predict_nearest(states, np.array([FORWARD, FORWARD, LEFT]))
+    assert guess.covered.tolist() == [True, True, False]
+    assert guess.next_states[0].tolist() == pose(9, 1).tolist() and guess.next_states[1].tolist() == pose(0, 5).tolist()
+    assert guess.next_states[2].tolist() == pose(8, 1).tolist() and guess.rule_ids[2] == -1
+    assert len(model) == 2 and model.predict(pose(8, 1), FORWARD) is None, "a guess is never learned"

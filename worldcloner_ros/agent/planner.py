@@ -30,7 +30,7 @@ the policy's 7x7 view. Numbers measured with it say so.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import IntEnum
 from typing import Any, Protocol, Sequence
 
@@ -76,6 +76,8 @@ class BatchModelLike(Protocol):
 
     def predict_batch(self, states: np.ndarray, actions: np.ndarray) -> PredictionLike: ...
 
+    def predict_nearest(self, states: np.ndarray, actions: np.ndarray) -> PredictionLike: ...
+
 
 class DoubtLike(Protocol):
     """What a novelty put in doubt (``agent.doubt.Doubt``); ``version`` changes with it."""
@@ -85,6 +87,8 @@ class DoubtLike(Protocol):
     def fill(self, states: np.ndarray, actions: np.ndarray, pred: PredictionLike) -> PredictionLike: ...
 
     def optimistic(self, states: np.ndarray, actions: np.ndarray, pred: PredictionLike) -> np.ndarray: ...
+
+    def changed(self, states: np.ndarray, actions: np.ndarray, pred: PredictionLike) -> np.ndarray: ...
 
 
 class StateKeys:
@@ -127,6 +131,7 @@ class Graph:
     states: np.ndarray  # (M, F)
     keys: np.ndarray  # (M,)
     depth: np.ndarray  # (M,)
+    novel: np.ndarray  # (M,) reached through what a novelty changed (see Planner)
     kind: np.ndarray  # (X, 7) Edge codes
     dst: np.ndarray  # (X, 7)
     complete: bool  # every reachable node expanded (within the horizon)
@@ -234,6 +239,7 @@ class PlannerStats:
     cache_hits: int = 0  # states answered by an earlier search
     capped: int = 0  # searches stopped at max_states without a target
     no_plan: int = 0  # states with no reachable target or a capped search: the policy acts
+    analogies: int = 0  # uncovered pairs in novel territory predicted by their nearest AABI
     explorations: int = 0  # searches that found no goal or doubt and went for an uncovered pair
     model_replans: int = 0  # plans dropped because a new model version changed their path
     doubt_replans: int = 0  # times every plan was dropped because what is doubted changed
@@ -265,6 +271,16 @@ class Planner:
     copy re-check the path its plan follows from where it stands (one ``predict_batch`` of the
     path's edges): a path whose predictions changed is replanned, one that still holds is kept.
     In DoorKeyChange the model changes every 1-2 batch steps, mostly in regions no plan uses.
+
+    Novel territory: a node reached through an edge the novelty changed (post-novelty
+    knowledge in a doubted context: LavaProof's lava cells, the far side of a door the blue
+    key opened), or through a guess made in novel territory, lies where nothing was seen
+    before the novelty, so "no change" is a poor guess for an uncovered pair there: it is
+    predicted by analogy, with the effect of the AABI that
+    would grow least to hold it (``RuleModel.predict_nearest``, what relaxation would learn
+    first). The pre-novelty LavaProof model never saw the goal entered from the lava; its
+    nearest AABI is "forward into the goal ends the episode at the goal". A wrong guess is
+    corrected by the real step it plans, like any other model error.
     """
 
     def __init__(self, model: BatchModelLike, schema: FeatureSchema, doubt: DoubtLike | None = None,
@@ -362,7 +378,7 @@ class Planner:
         nodes = np.array([u for u, _ in path])
         acts = np.array([a for _, a in path])
         graph = plan.graph
-        kind, succ, _ = self._edges(graph.states[nodes], acts, layout, graph.keys[nodes])
+        kind, succ, _, _ = self._edges(graph.states[nodes], acts, layout, graph.keys[nodes], graph.novel[nodes])
         want = graph.kind[nodes, acts]
         dst = graph.dst[nodes, acts]
         same = np.array_equal(kind, want) and np.array_equal(np.where(want == Edge.MOVE, succ, 0), np.where(want == Edge.MOVE, graph.keys[np.maximum(dst, 0)], 0))
@@ -371,20 +387,40 @@ class Planner:
         return same
 
     # ------------------------------------------------------------------ expansion
-    def _edges(self, states: np.ndarray, actions: np.ndarray, layout: Layout, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(edge kinds, successor keys, successor states) of (state, action) rows."""
+    def _edges(self, states: np.ndarray, actions: np.ndarray, layout: Layout, keys: np.ndarray,
+               novel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(edge kinds, successor keys, successor states, successor in novel territory) of
+        (state, action) rows; ``novel`` marks rows whose state lies in novel territory."""
         pred = self.model.predict_batch(states, actions)
         if self.doubt is not None:
             pred = self.doubt.fill(states, actions, pred)
+            pred, guessed = self._by_analogy(states, actions, pred, novel)
         covered = np.asarray(pred.covered)
         moved = derive_features_batch(pred.next_states, layout)
         succ = self.keys(moved)
         kind = np.where(covered, np.where(succ != keys, Edge.MOVE, Edge.SELF), Edge.UNKNOWN).astype(np.int8)
         kind[covered & pred.terminated] = Edge.DEAD
         kind[covered & pred.goal_reached] = Edge.GOAL
-        if self.doubt is not None:
-            kind[self.doubt.optimistic(states, actions, pred) & (kind != Edge.GOAL)] = Edge.DOUBT
-        return kind, succ, moved
+        if self.doubt is None:
+            return kind, succ, moved, np.zeros(len(kind), dtype=bool)
+        kind[self.doubt.optimistic(states, actions, pred) & (kind != Edge.GOAL)] = Edge.DOUBT
+        return kind, succ, moved, self.doubt.changed(states, actions, pred) | (novel & guessed)
+
+    def _by_analogy(self, states: np.ndarray, actions: np.ndarray, pred: PredictionLike, novel: np.ndarray) -> tuple[PredictionLike, np.ndarray]:
+        """Uncovered pairs in novel territory predicted by their nearest AABI
+        (``RuleModel.predict_nearest``); and which rows were."""
+        rows = np.flatnonzero(novel & ~np.asarray(pred.covered))
+        if not len(rows):
+            return pred, np.zeros(len(actions), dtype=bool)
+        guess = self.model.predict_nearest(states[rows], actions[rows])
+        self.stats.analogies += len(rows)
+        out = replace(pred, next_states=pred.next_states.copy(), terminated=pred.terminated.copy(), goal_reached=pred.goal_reached.copy(),
+                      covered=pred.covered.copy())
+        out.next_states[rows], out.terminated[rows], out.goal_reached[rows] = guess.next_states, guess.terminated, guess.goal_reached
+        out.covered[rows] = guess.covered
+        guessed = np.zeros(len(actions), dtype=bool)
+        guessed[rows] = guess.covered
+        return out, guessed
 
     def expand(self, root: np.ndarray, layout: Layout, stop_at_target: bool = True) -> Graph:
         """Breadth-first expansion of the model's predicted graph from ``root``.
@@ -396,11 +432,11 @@ class Planner:
         started = time.perf_counter()
         version = int(self.model.version)
         first = derive_features_batch(np.asarray(root)[None], layout)
-        states, keys, depth = [first], [self.keys(first)], [np.zeros(1, dtype=np.int64)]
+        states, keys, depth, novel = [first], [self.keys(first)], [np.zeros(1, dtype=np.int64)], [np.zeros(1, dtype=bool)]
         known_sorted, known_ids = keys[0].copy(), np.zeros(1, dtype=np.int64)
         kinds: list[np.ndarray] = []
         dsts: list[np.ndarray] = []
-        frontier, frontier_keys, count, level = first, keys[0], 1, 0
+        frontier, frontier_keys, frontier_novel, count, level = first, keys[0], novel[0], 1, 0
         target_seen, complete, capped = False, False, False
         while True:
             if not len(frontier) or level >= layout.max_steps:
@@ -412,8 +448,8 @@ class Planner:
             if target_seen and stop_at_target and count >= self.complete_below:
                 break
             k = len(frontier)
-            kind, succ_keys, moved = self._edges(np.repeat(frontier, NUM_ACTIONS, axis=0), np.tile(np.arange(NUM_ACTIONS), k),
-                                                 layout, np.repeat(frontier_keys, NUM_ACTIONS))
+            kind, succ_keys, moved, succ_novel = self._edges(np.repeat(frontier, NUM_ACTIONS, axis=0), np.tile(np.arange(NUM_ACTIONS), k),
+                                                             layout, np.repeat(frontier_keys, NUM_ACTIONS), np.repeat(frontier_novel, NUM_ACTIONS))
             follow = kind == Edge.MOVE
             unique, first_row, inverse = np.unique(succ_keys[follow], return_index=True, return_inverse=True)
             pos = np.minimum(np.searchsorted(known_sorted, unique), len(known_sorted) - 1)
@@ -423,10 +459,14 @@ class Planner:
             dst = np.full(len(kind), -1, dtype=np.int64)
             dst[follow] = ids[inverse]
             new_states, new_keys = moved[np.flatnonzero(follow)[first_row[fresh]]], unique[fresh]
+            reached_novel = np.zeros(len(unique), dtype=bool)
+            np.logical_or.at(reached_novel, inverse, succ_novel[follow])
+            new_novel = reached_novel[fresh]
             count += len(new_keys)
             level += 1
             states.append(new_states)
             keys.append(new_keys)
+            novel.append(new_novel)
             depth.append(np.full(len(new_keys), level, dtype=np.int64))
             merged = np.concatenate([known_sorted, new_keys])
             order = np.argsort(merged, kind="stable")
@@ -434,8 +474,8 @@ class Planner:
             kinds.append(kind.reshape(k, NUM_ACTIONS))
             dsts.append(dst.reshape(k, NUM_ACTIONS))
             target_seen = target_seen or bool(((kind == Edge.GOAL) | (kind == Edge.DOUBT)).any())
-            frontier, frontier_keys = new_states, new_keys
-        graph = Graph(version, 0, np.concatenate(states), np.concatenate(keys), np.concatenate(depth),
+            frontier, frontier_keys, frontier_novel = new_states, new_keys, new_novel
+        graph = Graph(version, 0, np.concatenate(states), np.concatenate(keys), np.concatenate(depth), np.concatenate(novel),
                       np.concatenate(kinds) if kinds else np.zeros((0, NUM_ACTIONS), dtype=np.int8),
                       np.concatenate(dsts) if dsts else np.zeros((0, NUM_ACTIONS), dtype=np.int64), complete, capped)
         self.stats.searches += 1

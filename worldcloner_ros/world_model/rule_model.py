@@ -46,6 +46,8 @@ from worldcloner_ros.world_model.serialization import RULE_SET, validate_rule_se
 
 #: Bits per word of the compiled predict_batch tables.
 WORD_BITS = 64
+#: Entries of the (rows, features, AABIs) width array ``predict_nearest`` builds at once.
+NEAREST_CHUNK = 4_000_000
 #: Relaxation tries the AABIs that would grow least, at most this many (a search bound:
 #: past it a point AABI is created, which later relaxes on its own).
 RELAX_CANDIDATES = 8
@@ -214,14 +216,18 @@ class _ActionIndex:
         return [self.slots[i] for i in bits_of(self.overlap_bits(interval.masks))]
 
     def growth(self, state_bits: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        """How many states each of ``slots``' AABIs would newly cover, relaxed to the state."""
-        ordinal_bits = state_bits[self.ordinal_axes, None]
-        categorical_bits = state_bits[self.categorical_axes, None]
-        width = np.empty((len(state_bits), len(slots)))
+        """How many states each of ``slots``' AABIs would newly cover, relaxed to the state:
+        (S,) for one state's (F,) bits, (N, S) for (N, F)."""
+        bits = np.asarray(state_bits)
+        many = bits.reshape(-1, bits.shape[-1])
+        ordinal_bits = many[:, self.ordinal_axes, None]
+        categorical_bits = many[:, self.categorical_axes, None]
         split = len(self.ordinal_axes)
-        width[:split] = np.maximum(self.hi[:, slots], ordinal_bits) - np.minimum(self.lo[:, slots], ordinal_bits) + 1
-        width[split:] = self.category_widths[:, slots] + (((self.category_masks[:, slots] >> categorical_bits) & 1) ^ 1)
-        return width.prod(axis=0) - self.volume[slots]
+        width = np.empty((len(many), bits.shape[-1], len(slots)))
+        width[:, :split] = np.maximum(self.hi[:, slots], ordinal_bits) - np.minimum(self.lo[:, slots], ordinal_bits) + 1
+        width[:, split:] = self.category_widths[:, slots] + (((self.category_masks[:, slots] >> categorical_bits) & 1) ^ 1)
+        out = width.prod(axis=1) - self.volume[slots]
+        return out[0] if bits.ndim == 1 else out
 
     def boxes(self) -> list[PreconditionBox]:
         return [box for box in self.slots if box is not None]
@@ -319,6 +325,35 @@ class RuleModel:
         rule = box.rule
         effect = rule.effect
         return Prediction(self._apply(effect, state), effect.outcome, rule.id, rule.probability(effect))
+
+    def predict_nearest(self, states: np.ndarray, actions: np.ndarray) -> BatchPrediction:
+        """For (N, F) states no rule covers: the prediction of the AABI of each action that
+        would grow least to hold the state (the one relaxation would expand first, whatever
+        its effect); ``covered`` is False where the action has no rule. A guess by analogy
+        for the planner, never learned from."""
+        states = np.asarray(states, dtype=STATE_DTYPE)
+        actions = np.asarray(actions)
+        count = len(states)
+        out = BatchPrediction(states.copy(), np.zeros(count, dtype=bool), np.zeros(count, dtype=bool), np.zeros(count, dtype=bool),
+                              np.full(count, -1, dtype=np.int64), np.zeros(count, dtype=bool))
+        for action in np.unique(actions).tolist():
+            index = self._index[self._check_action(action)]
+            boxes = index.boxes()
+            if not boxes:
+                continue
+            slots = np.array([box.slot for box in boxes], dtype=np.intp)
+            rows = np.flatnonzero(actions == action)
+            chunk = max(1, NEAREST_CHUNK // (len(slots) * len(self.space)))
+            for start in range(0, len(rows), chunk):
+                part = rows[start : start + chunk]
+                nearest = np.argmin(index.growth(states[part].astype(np.int64) - self._lows, slots), axis=1)
+                for row, b in zip(part.tolist(), nearest.tolist()):
+                    box = boxes[b]
+                    effect = box.rule.effect
+                    out.next_states[row] = self._apply(effect, states[row])
+                    out.terminated[row], out.goal_reached[row], out.covered[row] = effect.terminated, effect.goal_reached, True
+                    out.rule_ids[row], out.prior[row] = box.rule.id, box.prior
+        return out
 
     def sample(self, state: np.ndarray, action: int, rng: np.random.Generator) -> Prediction | None:
         """Like ``predict`` but draws the effect by its counts (stochastic rules)."""
